@@ -1,0 +1,84 @@
+"""What feature extraction produces per camera and position, and what graph calibration consumes.
+
+Cube frame: origin at the cube's centre, axes along its face normals, metres. A uniform cube has
+24 rotational symmetries, so one camera's ``camera_from_cube`` is known only up to one of them;
+resolving which is the calibration's job (see ``calibration.cube_symmetry``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from calibration.transforms import apply_transform
+
+CUBE_EDGE_M = 0.25  # the paper's green calibration cube
+
+# Corner signs of a unit cube; corner k sits at CORNER_SIGNS[k] * edge / 2 in the cube frame.
+CORNER_SIGNS = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], dtype=np.float64)
+# Outward normals of the six faces in the cube frame: +x, -x, +y, -y, +z, -z.
+FACE_NORMALS_CUBE = np.array([[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1]], dtype=np.float64)
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class FacePlane:
+    """One visible face as fitted in the camera frame.
+
+    ``normal`` (3,) unit vector pointing out of the cube (towards the camera); ``centroid`` (3,)
+    metres, mean of the face's points; ``points`` (N, 3) metres, the points assigned to the face;
+    ``rms_m`` their RMS distance to the fitted plane.
+    """
+
+    normal: np.ndarray
+    centroid: np.ndarray
+    points: np.ndarray
+    rms_m: float
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class CubeObservation:
+    """The cube as one camera saw it at one position.
+
+    ``camera_from_cube`` (4, 4) places the cube frame in the camera frame; the three visible faces
+    are the cube frame's +x, +y and +z faces, in that order in ``faces``. ``edge_m`` is the edge
+    length used for the model (the known edge unless it was fitted); ``rms_m`` is the RMS
+    point-to-model distance in metres; ``quality`` in [0, 1] (1 = perfect).
+    """
+
+    serial: str
+    position: str
+    camera_from_cube: np.ndarray
+    faces: tuple[FacePlane, FacePlane, FacePlane]
+    edge_m: float
+    rms_m: float
+    quality: float
+
+    @property
+    def face_centres(self) -> np.ndarray:
+        """Model centres (6, 3) of all six faces in the camera frame, metres, +x, -x, +y, -y, +z, -z."""
+        return apply_transform(self.camera_from_cube, FACE_NORMALS_CUBE * self.edge_m / 2)
+
+    @property
+    def face_normals(self) -> np.ndarray:
+        """Model outward normals (6, 3) of all six faces in the camera frame."""
+        return FACE_NORMALS_CUBE @ self.camera_from_cube[:3, :3].T
+
+    @property
+    def corners(self) -> np.ndarray:
+        """Model corners (8, 3) in the camera frame, metres."""
+        return apply_transform(self.camera_from_cube, CORNER_SIGNS * self.edge_m / 2)
+
+    @property
+    def points(self) -> np.ndarray:
+        """All face points (N, 3) in the camera frame, metres."""
+        return np.concatenate([face.points for face in self.faces])
+
+
+@dataclass(frozen=True, slots=True)
+class RejectedObservation:
+    """An observation that did not yield a cube, with a reason a user can act on."""
+
+    serial: str
+    position: str
+    reason: str

@@ -1,0 +1,228 @@
+"""Write a Recording as a ROS1 ``.bag`` laid out as librealsense's recorder (SDK <= 2.58) writes it.
+
+The topic layout and message types follow the real D435 recording in ``shared/fixtures``:
+``/file_version``, ``/device_0/info``, per sensor ``info`` and ``option/<name>/{value,description}``,
+per stream ``info``, ``info/camera_info``, ``image/data``, ``image/metadata`` and ``tf/0``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import lz4.frame
+import numpy as np
+from rosbags.rosbag1 import Writer
+from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+from scipy.spatial.transform import Rotation
+
+from calibration.camera_model import Intrinsics
+from cameras.errors import RecordingError
+from cameras.realsense_layout import (
+    BAG_FILE_VERSION,
+    COLOR_SENSOR_NAME,
+    DEPTH_SENSOR_NAME,
+    DISTORTION_NAMES,
+    TIMESTAMP_DOMAIN_NAMES,
+)
+from cameras.recording import Recording, StreamFrames
+
+# realsense_msgs/StreamInfo exactly as librealsense stores it, so its md5 matches real files
+STREAM_INFO_MSGDEF = (
+    "# This message defines meta information for a stream\n"
+    "# The stream type is expressed in the topic name\n\n"
+    "uint32 fps        # The nominal streaming rate, defined in Hz\n"
+    "string encoding   # Stream's data format\n"
+    "bool is_recommended # Is this stream recommended by RealSense SDK\n"
+)
+STATIC_TIME_NS = 1  # librealsense stamps device and stream descriptions at 1 ns
+FIRST_FRAME_TIME_NS = 1_000_000  # frames start shortly after the descriptions
+DEPTH_UNITS_DESCRIPTION = "Number of meters represented by a single depth unit"
+
+
+def _typestore() -> Any:
+    store = get_typestore(Stores.ROS1_NOETIC)
+    store.register(get_types_from_msg(STREAM_INFO_MSGDEF, "realsense_msgs/msg/StreamInfo"))
+    return store
+
+
+def _roslz4(data: bytes) -> bytes:
+    # roslz4 accepts only independent blocks with a content checksum and no stored size,
+    # the frame descriptor librealsense itself writes (FLG 0x64, BD 0x60)
+    return lz4.frame.compress(
+        data, block_size=lz4.frame.BLOCKSIZE_MAX1MB, block_linked=False, content_checksum=True, store_size=False
+    )
+
+
+class _BagMessages:
+    """Builds the messages of one recording; each ``put`` creates its connection on first use."""
+
+    def __init__(self, writer: Writer, store: Any) -> None:
+        self.writer, self.store, self.types = writer, store, store.types
+        self.connections: dict[str, Any] = {}
+
+    def put(self, topic: str, msgtype: str, time_ns: int, **fields: Any) -> None:
+        if topic not in self.connections:
+            self.connections[topic] = self.writer.add_connection(topic, msgtype, typestore=self.store)
+        message = self.types[msgtype](**fields)
+        self.writer.write(self.connections[topic], time_ns, self.store.serialize_ros1(message, msgtype))
+
+    def key_value(self, topic: str, time_ns: int, key: str, value: str) -> None:
+        self.put(topic, "diagnostic_msgs/msg/KeyValue", time_ns, key=key, value=value)
+
+    def header(self, seq: int, stamp_ns: int) -> Any:
+        stamp = self.types["builtin_interfaces/msg/Time"](sec=stamp_ns // 10**9, nanosec=stamp_ns % 10**9)
+        return self.types["std_msgs/msg/Header"](seq=seq, stamp=stamp, frame_id="0")
+
+
+def _camera_info_fields(messages: _BagMessages, intrinsics: Intrinsics) -> dict[str, Any]:
+    region = messages.types["sensor_msgs/msg/RegionOfInterest"](
+        x_offset=0, y_offset=0, height=0, width=0, do_rectify=False
+    )
+    return {
+        "header": messages.header(0, 0),
+        "height": intrinsics.height,
+        "width": intrinsics.width,
+        "distortion_model": DISTORTION_NAMES[intrinsics.model],
+        "D": np.asarray(intrinsics.coeffs, dtype=np.float64),
+        "K": intrinsics.K.ravel(),
+        "R": np.zeros(9),
+        "P": np.zeros(12),
+        "binning_x": 0,
+        "binning_y": 0,
+        "roi": region,
+    }
+
+
+def _transform_fields(messages: _BagMessages, matrix: np.ndarray) -> dict[str, Any]:
+    x, y, z, w = Rotation.from_matrix(matrix[:3, :3]).as_quat()
+    translation = messages.types["geometry_msgs/msg/Vector3"](*map(float, matrix[:3, 3]))
+    rotation = messages.types["geometry_msgs/msg/Quaternion"](x=float(x), y=float(y), z=float(z), w=float(w))
+    return {"translation": translation, "rotation": rotation}
+
+
+def _write_device(messages: _BagMessages, recording: Recording) -> None:
+    device = recording.device
+    messages.put("/file_version", "std_msgs/msg/UInt32", STATIC_TIME_NS, data=BAG_FILE_VERSION)
+    info = [
+        ("Name", device.name),
+        ("Serial Number", device.serial),
+        ("Firmware Version", device.firmware),
+        ("Recommended Firmware Version", device.firmware),
+        ("Physical Port", f"/sys/devices/virtual/booth/{device.serial}"),
+        ("Debug Op Code", "15"),
+        ("Advanced Mode", "YES"),
+        ("Product Id", device.product_id),
+        ("Usb Type Descriptor", device.usb_type),
+    ]
+    for key, value in info:
+        messages.key_value("/device_0/info", STATIC_TIME_NS, key, value)
+
+
+def _write_stream_description(
+    messages: _BagMessages, sensor: str, stream: str, encoding: str, frames: StreamFrames, intrinsics: Intrinsics
+) -> None:
+    base = f"/device_0/{sensor}/{stream}"
+    messages.put(
+        f"{base}/info",
+        "realsense_msgs/msg/StreamInfo",
+        STATIC_TIME_NS,
+        fps=frames.fps,
+        encoding=encoding,
+        is_recommended=True,
+    )
+    messages.put(
+        f"{base}/info/camera_info",
+        "sensor_msgs/msg/CameraInfo",
+        STATIC_TIME_NS,
+        **_camera_info_fields(messages, intrinsics),
+    )
+
+
+def _write_option(messages: _BagMessages, sensor: str, name: str, value: float, description: str) -> None:
+    base = f"/device_0/{sensor}/option/{name}"
+    messages.put(f"{base}/value", "std_msgs/msg/Float32", STATIC_TIME_NS, data=value)
+    messages.put(f"{base}/description", "std_msgs/msg/String", STATIC_TIME_NS, data=description)
+
+
+def _frame_events(recording: Recording) -> Iterator[tuple[float, str, str, str, int, np.ndarray, int]]:
+    streams = [("sensor_0", "Depth_0", "mono16", recording.depth)]
+    if recording.color is not None:
+        streams.append(("sensor_1", "Color_0", "rgb8", recording.color))
+    events = [
+        (stamp, sensor, stream, encoding, number, image, index)
+        for sensor, stream, encoding, frames in streams
+        for index, (image, stamp, number) in enumerate(
+            zip(frames.images, frames.timestamps_ms, frames.frame_numbers, strict=True)
+        )
+    ]
+    return iter(sorted(events, key=lambda event: event[0]))
+
+
+def _write_frames(messages: _BagMessages, recording: Recording) -> None:
+    events = list(_frame_events(recording))
+    if not events:
+        return
+    first_stamp_ms = events[0][0]
+    written_tf: set[str] = set()
+    for stamp_ms, sensor, stream, encoding, number, image, _ in events:
+        base = f"/device_0/{sensor}/{stream}"
+        time_ns = FIRST_FRAME_TIME_NS + round((stamp_ms - first_stamp_ms) * 1e6)
+        pixels = np.ascontiguousarray(image)
+        height, width = pixels.shape[:2]
+        messages.put(
+            f"{base}/image/data",
+            "sensor_msgs/msg/Image",
+            time_ns,
+            header=messages.header(number, round(stamp_ms * 1e6)),
+            height=height,
+            width=width,
+            encoding=encoding,
+            is_bigendian=0,
+            step=pixels.strides[0],
+            data=pixels.view(np.uint8).ravel(),
+        )
+        domain = recording.depth.timestamp_domain if stream == "Depth_0" else recording.color.timestamp_domain  # type: ignore[union-attr]
+        metadata = [
+            ("timestamp_domain", TIMESTAMP_DOMAIN_NAMES[domain]),
+            ("Frame Counter", str(number)),
+            ("Frame Timestamp", str(round(stamp_ms * 1000))),
+        ]
+        for key, value in metadata:
+            messages.key_value(f"{base}/image/metadata", time_ns, key, value)
+        if stream not in written_tf:
+            extrinsic = np.eye(4) if stream == "Depth_0" else recording.color_from_depth
+            messages.put(
+                f"{base}/tf/0", "geometry_msgs/msg/Transform", time_ns, **_transform_fields(messages, extrinsic)
+            )
+            written_tf.add(stream)
+
+
+def write_bag(path: Path, recording: Recording) -> None:
+    """Write ``recording`` to a new ROS1 bag at ``path`` (lz4 chunks, as librealsense writes them).
+
+    Refuses to overwrite an existing file.
+    """
+    if path.exists():
+        raise RecordingError(f"{path}: already exists; refusing to overwrite")
+    writer = Writer(path)
+    writer.set_compression(Writer.CompressionFormat.LZ4)
+    try:
+        writer.open()
+        writer.compressor = _roslz4  # rosbags' default lz4 frames are rejected by librealsense's roslz4
+        messages = _BagMessages(writer, _typestore())
+        _write_device(messages, recording)
+        messages.key_value("/device_0/sensor_0/info", STATIC_TIME_NS, "Name", DEPTH_SENSOR_NAME)
+        _write_stream_description(
+            messages, "sensor_0", "Depth_0", "mono16", recording.depth, recording.depth_intrinsics
+        )
+        _write_option(messages, "sensor_0", "Depth Units", recording.depth_scale, DEPTH_UNITS_DESCRIPTION)
+        if recording.color is not None and recording.color_intrinsics is not None:
+            messages.key_value("/device_0/sensor_1/info", STATIC_TIME_NS, "Name", COLOR_SENSOR_NAME)
+            _write_stream_description(
+                messages, "sensor_1", "Color_0", "rgb8", recording.color, recording.color_intrinsics
+            )
+        _write_frames(messages, recording)
+    finally:
+        writer.close()

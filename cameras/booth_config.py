@@ -1,0 +1,141 @@
+"""``booth.toml``: which cameras form the booth, row by row, and per-booth settings (DESIGN.md section 3)."""
+
+from __future__ import annotations
+
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+from calibration.observation import CUBE_EDGE_M
+from cameras.errors import BoothConfigError
+
+BOOTH_FILE = "booth.toml"
+MIN_DEPTH_SCALE_FACTOR = 0.5  # a factor outside [0.5, 2] is a typo, not a camera's scale error
+MAX_DEPTH_SCALE_FACTOR = 2.0
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class _CubeModel(_Strict):
+    edge_m: float = Field(CUBE_EDGE_M, gt=0.05, lt=2.0)
+
+
+class _RowModel(_Strict):
+    cameras: list[str] = Field(min_length=1)
+
+
+class _BoothModel(_Strict):
+    reference: str | None = None
+    cube: _CubeModel = _CubeModel()
+    rows: list[_RowModel] = Field(min_length=1)
+    depth_scale: dict[str, float] = {}
+    segmentation: dict[str, float | list[float]] = {}
+    capture: dict[str, int | float | str | bool] = {}
+
+    @field_validator("depth_scale")
+    @classmethod
+    def _plausible_scales(cls, scales: dict[str, float]) -> dict[str, float]:
+        for serial, factor in scales.items():
+            if not MIN_DEPTH_SCALE_FACTOR <= factor <= MAX_DEPTH_SCALE_FACTOR:
+                raise ValueError(f"factor {factor} for camera {serial} is outside [0.5, 2]")
+        return scales
+
+    @model_validator(mode="after")
+    def _consistent_serials(self) -> _BoothModel:
+        serials = [serial for row in self.rows for serial in row.cameras]
+        duplicates = sorted({s for s in serials if serials.count(s) > 1})
+        if duplicates:
+            raise ValueError(f"camera {duplicates[0]} appears in more than one place in rows")
+        if self.reference is not None and self.reference not in serials:
+            raise ValueError(f"reference camera {self.reference} is not in any row")
+        unknown = sorted(set(self.depth_scale) - set(serials))
+        if unknown:
+            raise ValueError(f"depth_scale names camera {unknown[0]}, which is not in any row")
+        return self
+
+
+@dataclass(frozen=True, slots=True)
+class BoothConfig:
+    """The booth's cameras by row (top row first), the reference camera and per-booth settings."""
+
+    rows: tuple[tuple[str, ...], ...]
+    reference: str
+    cube_edge_m: float = CUBE_EDGE_M
+    depth_scale: dict[str, float] = field(default_factory=dict)
+    segmentation: dict[str, float | list[float]] = field(default_factory=dict)
+    capture: dict[str, int | float | str | bool] = field(default_factory=dict)
+
+    @property
+    def serials(self) -> tuple[str, ...]:
+        return tuple(serial for row in self.rows for serial in row)
+
+    def position_of(self, serial: str) -> tuple[int, int]:
+        """(row, column) of a camera, both counted from 1; row 1 is the top row."""
+        for row_index, row in enumerate(self.rows, start=1):
+            if serial in row:
+                return row_index, row.index(serial) + 1
+        raise BoothConfigError(f"camera {serial} is not in booth.toml")
+
+
+def _field_path(error: dict[str, Any]) -> str:
+    return ".".join(str(part) for part in error["loc"]) or "booth.toml"
+
+
+def parse_booth_config(data: dict[str, Any], source: str = BOOTH_FILE) -> BoothConfig:
+    """Validate a parsed booth.toml; errors name the file and the offending key."""
+    try:
+        model = _BoothModel.model_validate(data)
+    except ValidationError as error:
+        first = error.errors()[0]
+        message = "unknown key" if first["type"] == "extra_forbidden" else first["msg"]
+        raise BoothConfigError(f"{source}: {_field_path(first)}: {message}") from error
+    rows = tuple(tuple(row.cameras) for row in model.rows)
+    return BoothConfig(
+        rows=rows,
+        reference=model.reference or rows[0][0],
+        cube_edge_m=model.cube.edge_m,
+        depth_scale=dict(model.depth_scale),
+        segmentation=dict(model.segmentation),
+        capture=dict(model.capture),
+    )
+
+
+def load_booth_config(path: Path) -> BoothConfig:
+    """Read and validate ``booth.toml`` at ``path``."""
+    try:
+        data = tomllib.loads(Path(path).read_text(encoding="utf-8"))
+    except FileNotFoundError as error:
+        raise BoothConfigError(f"{path}: not found") from error
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as error:
+        raise BoothConfigError(f"{path}: not valid TOML: {error}") from error
+    return parse_booth_config(data, str(path))
+
+
+def _toml_value(value: object) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, int | float):
+        return repr(value)
+    if isinstance(value, list | tuple):
+        return "[" + ", ".join(_toml_value(item) for item in value) + "]"
+    return '"' + str(value).replace("\\", "\\\\").replace('"', '\\"') + '"'
+
+
+def booth_config_to_toml(config: BoothConfig) -> str:
+    """Render ``config`` as booth.toml text that ``load_booth_config`` reads back unchanged."""
+    lines = [f"reference = {_toml_value(config.reference)}", "", "[cube]", f"edge_m = {config.cube_edge_m!r}"]
+    for row in config.rows:
+        lines += ["", "[[rows]]", f"cameras = {_toml_value(list(row))}"]
+    for table, values in (
+        ("depth_scale", config.depth_scale),
+        ("segmentation", config.segmentation),
+        ("capture", config.capture),
+    ):
+        if values:
+            lines += ["", f"[{table}]"] + [f"{_toml_value(key)} = {_toml_value(v)}" for key, v in values.items()]
+    return "\n".join(lines) + "\n"

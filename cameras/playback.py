@@ -1,0 +1,209 @@
+"""Read a RealSense recording (``.bag`` or ``.db3``) into a Recording with pyrealsense2's playback.
+
+Each sensor is played on its own from the start of the file (``seek(0)``, sensor-level ``open``
+and ``start`` into a frame queue): on these machines that is lossless, where ``rs.pipeline``
+playback drops leading framesets and starting both sensors together loses frames. Playback can
+crash the process on rare files, so ``read_recordings`` reads in worker processes and retries once.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import time
+from collections.abc import Iterable, Sequence
+from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
+from datetime import timedelta
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from calibration.camera_model import Distortion, Intrinsics
+from cameras.errors import RecordingError
+from cameras.recording import DeviceInfo, Recording, StreamFrames
+
+RECORDING_SUFFIXES = (".bag", ".db3")
+POLL_TIMEOUT_MS = 50  # short waits: non-real-time playback delivers frames as fast as we take them
+STREAM_TIMEOUT_S = 30.0  # a stream that has not ended by then is reported, not waited on forever
+QUEUE_CAPACITY = 4096  # frames per stream held before we copy them out; recordings are short bursts
+READ_ATTEMPTS = 2  # a crashed playback process is retried once
+
+_COLOR_CONVERSIONS = {
+    "rgb8": None,
+    "bgr8": cv2.COLOR_BGR2RGB,
+    "rgba8": cv2.COLOR_RGBA2RGB,
+    "bgra8": cv2.COLOR_BGRA2RGB,
+    "yuyv": cv2.COLOR_YUV2RGB_YUYV,
+    "uyvy": cv2.COLOR_YUV2RGB_UYVY,
+}
+
+
+def _rs() -> Any:
+    import pyrealsense2 as rs  # noqa: PLC0415 - the SDK stays out of modules that don't need it
+
+    return rs
+
+
+def _enum_name(value: Any) -> str:
+    return str(value).rsplit(".", 1)[-1]
+
+
+def _intrinsics(profile: Any) -> Intrinsics:
+    raw = profile.as_video_stream_profile().get_intrinsics()
+    return Intrinsics(
+        width=raw.width,
+        height=raw.height,
+        fx=raw.fx,
+        fy=raw.fy,
+        ppx=raw.ppx,
+        ppy=raw.ppy,
+        model=Distortion(_enum_name(raw.model)),
+        coeffs=tuple(float(c) for c in raw.coeffs),  # type: ignore[arg-type]
+    )
+
+
+def _extrinsic(source: Any, target: Any) -> np.ndarray:
+    raw = source.get_extrinsics_to(target)
+    matrix = np.eye(4)
+    matrix[:3, :3] = np.asarray(raw.rotation, dtype=np.float64).reshape(3, 3).T  # librealsense is column-major
+    matrix[:3, 3] = raw.translation
+    return matrix
+
+
+def _device_info(rs: Any, device: Any) -> DeviceInfo:
+    def info(key: str, default: str) -> str:
+        field = getattr(rs.camera_info, key)
+        return device.get_info(field) if device.supports(field) else default
+
+    return DeviceInfo(
+        serial=info("serial_number", ""),
+        name=info("name", "unknown"),
+        firmware=info("firmware_version", ""),
+        product_id=info("product_id", ""),
+        usb_type=info("usb_type_descriptor", ""),
+    )
+
+
+def _image(rs: Any, frame: Any, format_name: str) -> np.ndarray:
+    pixels = np.asanyarray(frame.get_data()).copy()
+    if format_name == "z16":
+        return pixels
+    conversion = _COLOR_CONVERSIONS[format_name]
+    return pixels if conversion is None else cv2.cvtColor(pixels, conversion)
+
+
+def _play_stream(rs: Any, path: Path, playback: Any, sensor: Any, profile: Any) -> StreamFrames:
+    format_name = _enum_name(profile.format())
+    playback.seek(timedelta(0))
+    queue = rs.frame_queue(QUEUE_CAPACITY, keep_frames=True)
+    sensor.open(profile)
+    sensor.start(queue)
+    images, stamps, numbers, domain = [], [], [], "hardware_clock"
+    deadline = time.monotonic() + STREAM_TIMEOUT_S
+    try:
+        while True:
+            received, frame = queue.try_wait_for_frame(POLL_TIMEOUT_MS)
+            if received:
+                images.append(_image(rs, frame, format_name))
+                stamps.append(float(frame.get_timestamp()))
+                numbers.append(int(frame.get_frame_number()))
+                domain = _enum_name(frame.get_frame_timestamp_domain())
+            elif playback.current_status() == rs.playback_status.stopped:
+                break
+            elif time.monotonic() > deadline:
+                raise RecordingError(f"{path}: {profile.stream_name()} stream did not end within {STREAM_TIMEOUT_S} s")
+    finally:
+        sensor.stop()
+        sensor.close()
+    return StreamFrames(tuple(images), tuple(stamps), tuple(numbers), fps=int(profile.fps()), timestamp_domain=domain)
+
+
+def _find_profile(sensors: Sequence[Any], stream: Any, formats: Iterable[str]) -> tuple[Any, Any] | None:
+    allowed = set(formats)
+    for sensor in sensors:
+        for profile in sensor.get_stream_profiles():
+            if profile.stream_type() == stream and _enum_name(profile.format()) in allowed:
+                return sensor, profile
+    return None
+
+
+def read_recording(path: Path) -> Recording:
+    """Read one recording in this process: depth (z16) and colour streams, intrinsics, extrinsic, serial.
+
+    Other streams (infrared, motion) are ignored. Raises RecordingError naming the file when it
+    is missing, unreadable or has no depth stream.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise RecordingError(f"{path}: no such recording")
+    if path.suffix not in RECORDING_SUFFIXES:
+        raise RecordingError(f"{path}: not a RealSense recording (expected {' or '.join(RECORDING_SUFFIXES)})")
+    rs = _rs()
+    try:
+        device = rs.context().load_device(str(path))
+    except RuntimeError as error:
+        raise RecordingError(f"{path}: cannot be opened by librealsense: {error}") from error
+    playback = device.as_playback()
+    playback.set_real_time(False)
+    sensors = list(device.query_sensors())
+    depth = _find_profile(sensors, rs.stream.depth, ["z16"])
+    if depth is None:
+        raise RecordingError(f"{path}: has no z16 depth stream")
+    color = _find_profile(sensors, rs.stream.color, _COLOR_CONVERSIONS)
+    try:
+        depth_frames = _play_stream(rs, path, playback, *depth)
+        color_frames = _play_stream(rs, path, playback, *color) if color else None
+        depth_scale = float(depth[0].as_depth_sensor().get_depth_scale())
+    except RuntimeError as error:
+        raise RecordingError(f"{path}: playback failed: {error}") from error
+    return Recording(
+        device=_device_info(rs, device),
+        depth_scale=depth_scale,
+        depth_intrinsics=_intrinsics(depth[1]),
+        depth=depth_frames,
+        color_intrinsics=_intrinsics(color[1]) if color else None,
+        color=color_frames,
+        color_from_depth=_extrinsic(depth[1], color[1]) if color else np.eye(4),
+    )
+
+
+def _read_with_retry(pool_factory: Any, paths: Sequence[Path]) -> dict[Path, Recording | RecordingError]:
+    results: dict[Path, Recording | RecordingError] = {}
+    pending = list(paths)
+    for _attempt in range(READ_ATTEMPTS):
+        if not pending:
+            break
+        crashed: list[Path] = []
+        with pool_factory() as pool:
+            futures = {path: pool.submit(_read_or_error, path) for path in pending}
+            for path, future in futures.items():
+                try:
+                    results[path] = future.result()
+                except BrokenProcessPool:
+                    crashed.append(path)
+        pending = crashed
+    for path in pending:
+        results[path] = RecordingError(f"{path}: playback crashed the reader process twice")
+    return results
+
+
+def _read_or_error(path: Path) -> Recording | RecordingError:
+    try:
+        return read_recording(path)
+    except RecordingError as error:
+        return error
+
+
+def read_recordings(paths: Sequence[Path], workers: int = 2) -> dict[Path, Recording | RecordingError]:
+    """Read many recordings in ``workers`` processes; each path maps to its Recording or its error.
+
+    A process crash inside librealsense costs only a retry of the files that were in flight.
+    """
+    context = multiprocessing.get_context("spawn")  # never fork a process that has librealsense loaded
+
+    def pool_factory() -> ProcessPoolExecutor:
+        return ProcessPoolExecutor(max_workers=max(1, workers), mp_context=context)
+
+    return _read_with_retry(pool_factory, [Path(p) for p in paths])

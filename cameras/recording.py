@@ -1,0 +1,85 @@
+"""The in-memory form of one camera's recording (one ``.bag`` or ``.db3`` file)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from calibration.camera_model import Intrinsics
+from calibration.rgbd import RGBDFrame
+
+
+@dataclass(frozen=True, slots=True)
+class DeviceInfo:
+    """What a RealSense device reports about itself (``rs2_camera_info``)."""
+
+    serial: str
+    name: str = "Intel RealSense D415"
+    firmware: str = "05.16.00.01"
+    product_id: str = "0AD3"
+    usb_type: str = "3.2"
+
+
+@dataclass(frozen=True, slots=True)
+class StreamFrames:
+    """The frames of one stream: images with their device timestamps (ms) and frame numbers."""
+
+    images: tuple[np.ndarray, ...]
+    timestamps_ms: tuple[float, ...]
+    frame_numbers: tuple[int, ...]
+    fps: int = 30
+    timestamp_domain: str = "hardware_clock"
+
+    def __post_init__(self) -> None:
+        if not len(self.images) == len(self.timestamps_ms) == len(self.frame_numbers):
+            raise ValueError("stream frames: images, timestamps and frame numbers differ in count")
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class Recording:
+    """One camera's recording: device info, depth (z16) and colour (rgb8) streams and calibration.
+
+    ``color_from_depth`` (4, 4) maps points in the depth sensor's frame to the colour sensor's frame.
+    ``color`` and ``color_intrinsics`` are None when the recording has no colour stream.
+    """
+
+    device: DeviceInfo
+    depth_scale: float
+    depth_intrinsics: Intrinsics
+    depth: StreamFrames
+    color_intrinsics: Intrinsics | None
+    color: StreamFrames | None
+    color_from_depth: np.ndarray = field(default_factory=lambda: np.eye(4))
+
+    @property
+    def serial(self) -> str:
+        return self.device.serial
+
+    def frames(self) -> list[RGBDFrame]:
+        """Pair every depth frame with the colour frame nearest in time."""
+        paired = []
+        for image, stamp, number in zip(
+            self.depth.images, self.depth.timestamps_ms, self.depth.frame_numbers, strict=True
+        ):
+            color_rgb, color_stamp, color_number = None, 0.0, 0
+            if self.color is not None and self.color.images:
+                nearest = int(np.argmin(np.abs(np.asarray(self.color.timestamps_ms) - stamp)))
+                color_rgb = self.color.images[nearest]
+                color_stamp, color_number = self.color.timestamps_ms[nearest], self.color.frame_numbers[nearest]
+            paired.append(
+                RGBDFrame(
+                    serial=self.serial,
+                    depth_raw=image,
+                    depth_scale=self.depth_scale,
+                    depth_intrinsics=self.depth_intrinsics,
+                    color_rgb=color_rgb,
+                    color_intrinsics=self.color_intrinsics,
+                    color_from_depth=self.color_from_depth,
+                    depth_timestamp_ms=stamp,
+                    color_timestamp_ms=color_stamp,
+                    depth_frame_number=number,
+                    color_frame_number=color_number,
+                )
+            )
+        return paired
