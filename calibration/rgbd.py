@@ -8,6 +8,9 @@ import numpy as np
 
 from calibration.camera_model import Intrinsics
 
+# D4xx firmware writes 65535 for saturated or otherwise unusable pixels; like 0, it is no data
+INVALID_DEPTH_RAW = np.iinfo(np.uint16).max
+
 
 @dataclass(frozen=True, slots=True, eq=False)
 class RGBDFrame:
@@ -32,5 +35,7 @@ class RGBDFrame:
 
     @property
     def depth_m(self) -> np.ndarray:
-        """Depth image (H, W) in metres, 0 where there is no data."""
-        return self.depth_raw.astype(np.float64) * self.depth_scale
+        """Depth image (H, W) in metres, 0 where there is no data (raw 0 or saturated 65535)."""
+        depth = self.depth_raw.astype(np.float64) * self.depth_scale
+        depth[self.depth_raw == INVALID_DEPTH_RAW] = 0.0
+        return depth

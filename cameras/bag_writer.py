@@ -7,7 +7,8 @@ per stream ``info``, ``info/camera_info``, ``image/data``, ``image/metadata`` an
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -39,6 +40,7 @@ STREAM_INFO_MSGDEF = (
 STATIC_TIME_NS = 1  # librealsense stamps device and stream descriptions at 1 ns
 FIRST_FRAME_TIME_NS = 1_000_000  # frames start shortly after the descriptions
 DEPTH_UNITS_DESCRIPTION = "Number of meters represented by a single depth unit"
+SENSOR_NAMES = {0: DEPTH_SENSOR_NAME, 1: COLOR_SENSOR_NAME, 2: "Motion Module"}
 
 
 def _typestore() -> Any:
@@ -120,23 +122,20 @@ def _write_device(messages: _BagMessages, recording: Recording) -> None:
         messages.key_value("/device_0/info", STATIC_TIME_NS, key, value)
 
 
-def _write_stream_description(
-    messages: _BagMessages, sensor: str, stream: str, encoding: str, frames: StreamFrames, intrinsics: Intrinsics
-) -> None:
-    base = f"/device_0/{sensor}/{stream}"
+def _write_stream_description(messages: _BagMessages, stream: VideoStream) -> None:
     messages.put(
-        f"{base}/info",
+        f"{stream.topic}/info",
         "realsense_msgs/msg/StreamInfo",
         STATIC_TIME_NS,
-        fps=frames.fps,
-        encoding=encoding,
+        fps=stream.frames.fps,
+        encoding=stream.encoding,
         is_recommended=True,
     )
     messages.put(
-        f"{base}/info/camera_info",
+        f"{stream.topic}/info/camera_info",
         "sensor_msgs/msg/CameraInfo",
         STATIC_TIME_NS,
-        **_camera_info_fields(messages, intrinsics),
+        **_camera_info_fields(messages, stream.intrinsics),
     )
 
 
@@ -146,66 +145,94 @@ def _write_option(messages: _BagMessages, sensor: str, name: str, value: float, 
     messages.put(f"{base}/description", "std_msgs/msg/String", STATIC_TIME_NS, data=description)
 
 
-def _frame_events(recording: Recording) -> Iterator[tuple[float, str, str, str, int, np.ndarray, int]]:
-    streams = [("sensor_0", "Depth_0", "mono16", recording.depth)]
-    if recording.color is not None:
-        streams.append(("sensor_1", "Color_0", "rgb8", recording.color))
-    events = [
-        (stamp, sensor, stream, encoding, number, image, index)
-        for sensor, stream, encoding, frames in streams
-        for index, (image, stamp, number) in enumerate(
-            zip(frames.images, frames.timestamps_ms, frames.frame_numbers, strict=True)
-        )
-    ]
-    return iter(sorted(events, key=lambda event: event[0]))
+@dataclass(frozen=True, slots=True, eq=False)
+class VideoStream:
+    """One image stream of a bag: where it sits (``sensor_<k>/<Name>_<index>``), its encoding and frames.
+
+    ``depth_to_stream`` (4, 4) is the stream's extrinsic from the depth stream, written as its ``tf/0``.
+    """
+
+    sensor: int
+    name: str
+    encoding: str
+    frames: StreamFrames
+    intrinsics: Intrinsics
+    depth_to_stream: np.ndarray = field(default_factory=lambda: np.eye(4))
+
+    @property
+    def topic(self) -> str:
+        return f"/device_0/sensor_{self.sensor}/{self.name}"
 
 
-def _write_frames(messages: _BagMessages, recording: Recording) -> None:
-    events = list(_frame_events(recording))
-    if not events:
-        return
-    first_stamp_ms = events[0][0]
-    written_tf: set[str] = set()
-    for stamp_ms, sensor, stream, encoding, number, image, _ in events:
-        base = f"/device_0/{sensor}/{stream}"
-        time_ns = FIRST_FRAME_TIME_NS + round((stamp_ms - first_stamp_ms) * 1e6)
-        pixels = np.ascontiguousarray(image)
-        height, width = pixels.shape[:2]
-        messages.put(
-            f"{base}/image/data",
-            "sensor_msgs/msg/Image",
-            time_ns,
-            header=messages.header(number, round(stamp_ms * 1e6)),
-            height=height,
-            width=width,
-            encoding=encoding,
-            is_bigendian=0,
-            step=pixels.strides[0],
-            data=pixels.view(np.uint8).ravel(),
+def _streams(recording: Recording) -> list[VideoStream]:
+    streams = [VideoStream(0, "Depth_0", "mono16", recording.depth, recording.depth_intrinsics)]
+    if recording.color is not None and recording.color_intrinsics is not None:
+        streams.append(
+            VideoStream(1, "Color_0", "rgb8", recording.color, recording.color_intrinsics, recording.color_from_depth)
         )
-        domain = recording.depth.timestamp_domain if stream == "Depth_0" else recording.color.timestamp_domain  # type: ignore[union-attr]
-        metadata = [
-            ("timestamp_domain", TIMESTAMP_DOMAIN_NAMES[domain]),
-            ("Frame Counter", str(number)),
-            ("Frame Timestamp", str(round(stamp_ms * 1000))),
-        ]
-        for key, value in metadata:
-            messages.key_value(f"{base}/image/metadata", time_ns, key, value)
-        if stream not in written_tf:
-            extrinsic = np.eye(4) if stream == "Depth_0" else recording.color_from_depth
-            messages.put(
-                f"{base}/tf/0", "geometry_msgs/msg/Transform", time_ns, **_transform_fields(messages, extrinsic)
+    return streams
+
+
+def _write_frames(messages: _BagMessages, streams: Sequence[VideoStream]) -> None:
+    events = sorted(
+        (
+            (stamp, order, stream, number, image)
+            for order, stream in enumerate(streams)
+            for image, stamp, number in zip(
+                stream.frames.images, stream.frames.timestamps_ms, stream.frames.frame_numbers, strict=True
             )
-            written_tf.add(stream)
+        ),
+        key=lambda event: (event[0], event[1]),
+    )
+    first_stamp_ms = events[0][0] if events else 0.0
+    written_tf: set[str] = set()
+    for stamp_ms, _, stream, number, image in events:
+        time_ns = FIRST_FRAME_TIME_NS + round((stamp_ms - first_stamp_ms) * 1e6)
+        _write_image(messages, stream, time_ns, stamp_ms, number, image)
+        if stream.topic not in written_tf:
+            messages.put(
+                f"{stream.topic}/tf/0",
+                "geometry_msgs/msg/Transform",
+                time_ns,
+                **_transform_fields(messages, stream.depth_to_stream),
+            )
+            written_tf.add(stream.topic)
 
 
-def write_bag(path: Path, recording: Recording) -> None:
+def _write_image(
+    messages: _BagMessages, stream: VideoStream, time_ns: int, stamp_ms: float, number: int, image: np.ndarray
+) -> None:
+    pixels = np.ascontiguousarray(image)
+    messages.put(
+        f"{stream.topic}/image/data",
+        "sensor_msgs/msg/Image",
+        time_ns,
+        header=messages.header(number, round(stamp_ms * 1e6)),
+        height=pixels.shape[0],
+        width=pixels.shape[1],
+        encoding=stream.encoding,
+        is_bigendian=0,
+        step=pixels.strides[0],
+        data=pixels.view(np.uint8).ravel(),
+    )
+    metadata = [
+        ("timestamp_domain", TIMESTAMP_DOMAIN_NAMES[stream.frames.timestamp_domain]),
+        ("Frame Counter", str(number)),
+        ("Frame Timestamp", str(round(stamp_ms * 1000))),  # microseconds, as the firmware reports it
+    ]
+    for key, value in metadata:
+        messages.key_value(f"{stream.topic}/image/metadata", time_ns, key, value)
+
+
+def write_bag(path: Path, recording: Recording, extra_streams: Sequence[VideoStream] = ()) -> None:
     """Write ``recording`` to a new ROS1 bag at ``path`` (lz4 chunks, as librealsense writes them).
 
-    Refuses to overwrite an existing file.
+    ``extra_streams`` adds further image streams (e.g. infrared on sensor 0) as real recordings may
+    carry. Refuses to overwrite an existing file.
     """
     if path.exists():
         raise RecordingError(f"{path}: already exists; refusing to overwrite")
+    streams = [*_streams(recording), *extra_streams]
     writer = Writer(path)
     writer.set_compression(Writer.CompressionFormat.LZ4)
     try:
@@ -213,16 +240,12 @@ def write_bag(path: Path, recording: Recording) -> None:
         writer.compressor = _roslz4  # rosbags' default lz4 frames are rejected by librealsense's roslz4
         messages = _BagMessages(writer, _typestore())
         _write_device(messages, recording)
-        messages.key_value("/device_0/sensor_0/info", STATIC_TIME_NS, "Name", DEPTH_SENSOR_NAME)
-        _write_stream_description(
-            messages, "sensor_0", "Depth_0", "mono16", recording.depth, recording.depth_intrinsics
-        )
+        for sensor in sorted({stream.sensor for stream in streams}):
+            name = SENSOR_NAMES.get(sensor, f"Sensor {sensor}")
+            messages.key_value(f"/device_0/sensor_{sensor}/info", STATIC_TIME_NS, "Name", name)
+        for stream in streams:
+            _write_stream_description(messages, stream)
         _write_option(messages, "sensor_0", "Depth Units", recording.depth_scale, DEPTH_UNITS_DESCRIPTION)
-        if recording.color is not None and recording.color_intrinsics is not None:
-            messages.key_value("/device_0/sensor_1/info", STATIC_TIME_NS, "Name", COLOR_SENSOR_NAME)
-            _write_stream_description(
-                messages, "sensor_1", "Color_0", "rgb8", recording.color, recording.color_intrinsics
-            )
-        _write_frames(messages, recording)
+        _write_frames(messages, streams)
     finally:
         writer.close()

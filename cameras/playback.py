@@ -40,17 +40,19 @@ _COLOR_CONVERSIONS = {
 }
 
 
-def _rs() -> Any:
+def rs_module() -> Any:
     import pyrealsense2 as rs  # noqa: PLC0415 - the SDK stays out of modules that don't need it
 
     return rs
 
 
-def _enum_name(value: Any) -> str:
+def enum_name(value: Any) -> str:
+    """``rs.format.z16`` -> ``"z16"``."""
     return str(value).rsplit(".", 1)[-1]
 
 
-def _intrinsics(profile: Any) -> Intrinsics:
+def intrinsics_of(profile: Any) -> Intrinsics:
+    """A video stream profile's intrinsics."""
     raw = profile.as_video_stream_profile().get_intrinsics()
     return Intrinsics(
         width=raw.width,
@@ -59,12 +61,13 @@ def _intrinsics(profile: Any) -> Intrinsics:
         fy=raw.fy,
         ppx=raw.ppx,
         ppy=raw.ppy,
-        model=Distortion(_enum_name(raw.model)),
+        model=Distortion(enum_name(raw.model)),
         coeffs=tuple(float(c) for c in raw.coeffs),  # type: ignore[arg-type]
     )
 
 
-def _extrinsic(source: Any, target: Any) -> np.ndarray:
+def extrinsic(source: Any, target: Any) -> np.ndarray:
+    """``target_from_source`` (4, 4) between two stream profiles, metres."""
     raw = source.get_extrinsics_to(target)
     matrix = np.eye(4)
     matrix[:3, :3] = np.asarray(raw.rotation, dtype=np.float64).reshape(3, 3).T  # librealsense is column-major
@@ -72,7 +75,9 @@ def _extrinsic(source: Any, target: Any) -> np.ndarray:
     return matrix
 
 
-def _device_info(rs: Any, device: Any) -> DeviceInfo:
+def device_info(rs: Any, device: Any) -> DeviceInfo:
+    """What the (playback) device reports about itself."""
+
     def info(key: str, default: str) -> str:
         field = getattr(rs.camera_info, key)
         return device.get_info(field) if device.supports(field) else default
@@ -86,7 +91,7 @@ def _device_info(rs: Any, device: Any) -> DeviceInfo:
     )
 
 
-def _image(rs: Any, frame: Any, format_name: str) -> np.ndarray:
+def _image(frame: Any, format_name: str) -> np.ndarray:
     pixels = np.asanyarray(frame.get_data()).copy()
     if format_name == "z16":
         return pixels
@@ -94,8 +99,11 @@ def _image(rs: Any, frame: Any, format_name: str) -> np.ndarray:
     return pixels if conversion is None else cv2.cvtColor(pixels, conversion)
 
 
-def _play_stream(rs: Any, path: Path, playback: Any, sensor: Any, profile: Any) -> StreamFrames:
-    format_name = _enum_name(profile.format())
+def play_stream(
+    rs: Any, path: Path, playback: Any, sensor: Any, profile: Any, keep_images: bool = True
+) -> StreamFrames:
+    """Play one stream of a loaded recording from its start; images are kept only if ``keep_images``."""
+    format_name = enum_name(profile.format())
     playback.seek(timedelta(0))
     queue = rs.frame_queue(QUEUE_CAPACITY, keep_frames=True)
     sensor.open(profile)
@@ -106,10 +114,11 @@ def _play_stream(rs: Any, path: Path, playback: Any, sensor: Any, profile: Any) 
         while True:
             received, frame = queue.try_wait_for_frame(POLL_TIMEOUT_MS)
             if received:
-                images.append(_image(rs, frame, format_name))
+                if keep_images:
+                    images.append(_image(frame, format_name))
                 stamps.append(float(frame.get_timestamp()))
                 numbers.append(int(frame.get_frame_number()))
-                domain = _enum_name(frame.get_frame_timestamp_domain())
+                domain = enum_name(frame.get_frame_timestamp_domain())
             elif playback.current_status() == rs.playback_status.stopped:
                 break
             elif time.monotonic() > deadline:
@@ -117,14 +126,27 @@ def _play_stream(rs: Any, path: Path, playback: Any, sensor: Any, profile: Any) 
     finally:
         sensor.stop()
         sensor.close()
+    if not keep_images:
+        images = [np.empty(0)] * len(stamps)  # counted, not kept
     return StreamFrames(tuple(images), tuple(stamps), tuple(numbers), fps=int(profile.fps()), timestamp_domain=domain)
+
+
+def load_playback_device(rs: Any, path: Path) -> tuple[Any, Any]:
+    """Open a recording as a librealsense playback device in non-real-time mode."""
+    try:
+        device = rs.context().load_device(str(path))
+    except RuntimeError as error:
+        raise RecordingError(f"{path}: cannot be opened by librealsense: {error}") from error
+    playback = device.as_playback()
+    playback.set_real_time(False)
+    return device, playback
 
 
 def _find_profile(sensors: Sequence[Any], stream: Any, formats: Iterable[str]) -> tuple[Any, Any] | None:
     allowed = set(formats)
     for sensor in sensors:
         for profile in sensor.get_stream_profiles():
-            if profile.stream_type() == stream and _enum_name(profile.format()) in allowed:
+            if profile.stream_type() == stream and enum_name(profile.format()) in allowed:
                 return sensor, profile
     return None
 
@@ -140,32 +162,27 @@ def read_recording(path: Path) -> Recording:
         raise RecordingError(f"{path}: no such recording")
     if path.suffix not in RECORDING_SUFFIXES:
         raise RecordingError(f"{path}: not a RealSense recording (expected {' or '.join(RECORDING_SUFFIXES)})")
-    rs = _rs()
-    try:
-        device = rs.context().load_device(str(path))
-    except RuntimeError as error:
-        raise RecordingError(f"{path}: cannot be opened by librealsense: {error}") from error
-    playback = device.as_playback()
-    playback.set_real_time(False)
+    rs = rs_module()
+    device, playback = load_playback_device(rs, path)
     sensors = list(device.query_sensors())
     depth = _find_profile(sensors, rs.stream.depth, ["z16"])
     if depth is None:
         raise RecordingError(f"{path}: has no z16 depth stream")
     color = _find_profile(sensors, rs.stream.color, _COLOR_CONVERSIONS)
     try:
-        depth_frames = _play_stream(rs, path, playback, *depth)
-        color_frames = _play_stream(rs, path, playback, *color) if color else None
+        depth_frames = play_stream(rs, path, playback, *depth)
+        color_frames = play_stream(rs, path, playback, *color) if color else None
         depth_scale = float(depth[0].as_depth_sensor().get_depth_scale())
     except RuntimeError as error:
         raise RecordingError(f"{path}: playback failed: {error}") from error
     return Recording(
-        device=_device_info(rs, device),
+        device=device_info(rs, device),
         depth_scale=depth_scale,
-        depth_intrinsics=_intrinsics(depth[1]),
+        depth_intrinsics=intrinsics_of(depth[1]),
         depth=depth_frames,
-        color_intrinsics=_intrinsics(color[1]) if color else None,
+        color_intrinsics=intrinsics_of(color[1]) if color else None,
         color=color_frames,
-        color_from_depth=_extrinsic(depth[1], color[1]) if color else np.eye(4),
+        color_from_depth=extrinsic(depth[1], color[1]) if color else np.eye(4),
     )
 
 

@@ -59,11 +59,34 @@ def _add_synth(commands: argparse._SubParsersAction) -> None:
     parser.set_defaults(handler=_synth)
 
 
+def _inspect(args: argparse.Namespace) -> int:
+    import json  # noqa: PLC0415
+
+    from cameras.inspect import format_summary, inspect_isolated  # noqa: PLC0415
+
+    summary = inspect_isolated(Path(args.file))
+    print(json.dumps(summary.to_dict(), indent=2) if args.json else format_summary(summary))
+    return EXIT_OK
+
+
+def _add_inspect(commands: argparse._SubParsersAction) -> None:
+    parser = commands.add_parser(
+        "inspect",
+        help="show what a .bag or .db3 recording holds",
+        description="Device, streams, intrinsics, depth units, depth-to-colour extrinsic, frame counts and "
+        "timestamps of one RealSense recording, as librealsense plays it.",
+    )
+    parser.add_argument("file", help="a .bag or .db3 recording")
+    parser.add_argument("--json", action="store_true", help="print JSON instead of text")
+    parser.set_defaults(handler=_inspect)
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The ``booth`` argument parser with all sub-commands."""
     parser = argparse.ArgumentParser(prog="booth", description="Calibrate a multi-camera RealSense booth.")
     commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     _add_synth(commands)
+    _add_inspect(commands)
     return parser
 
 
