@@ -8,11 +8,8 @@ crash the process on rare files, so ``read_recordings`` reads in worker processe
 
 from __future__ import annotations
 
-import multiprocessing
 import time
 from collections.abc import Iterable, Sequence
-from concurrent.futures import ProcessPoolExecutor
-from concurrent.futures.process import BrokenProcessPool
 from datetime import timedelta
 from pathlib import Path
 from typing import Any
@@ -22,13 +19,13 @@ import numpy as np
 
 from calibration.camera_model import Distortion, Intrinsics
 from cameras.errors import RecordingError
+from cameras.isolation import map_isolated
 from cameras.recording import DeviceInfo, Recording, StreamFrames
 
 RECORDING_SUFFIXES = (".bag", ".db3")
 POLL_TIMEOUT_MS = 50  # short waits: non-real-time playback delivers frames as fast as we take them
 STREAM_TIMEOUT_S = 30.0  # a stream that has not ended by then is reported, not waited on forever
 QUEUE_CAPACITY = 4096  # frames per stream held before we copy them out; recordings are short bursts
-READ_ATTEMPTS = 2  # a crashed playback process is retried once
 
 _COLOR_CONVERSIONS = {
     "rgb8": None,
@@ -186,26 +183,6 @@ def read_recording(path: Path) -> Recording:
     )
 
 
-def _read_with_retry(pool_factory: Any, paths: Sequence[Path]) -> dict[Path, Recording | RecordingError]:
-    results: dict[Path, Recording | RecordingError] = {}
-    pending = list(paths)
-    for _attempt in range(READ_ATTEMPTS):
-        if not pending:
-            break
-        crashed: list[Path] = []
-        with pool_factory() as pool:
-            futures = {path: pool.submit(_read_or_error, path) for path in pending}
-            for path, future in futures.items():
-                try:
-                    results[path] = future.result()
-                except BrokenProcessPool:
-                    crashed.append(path)
-        pending = crashed
-    for path in pending:
-        results[path] = RecordingError(f"{path}: playback crashed the reader process twice")
-    return results
-
-
 def _read_or_error(path: Path) -> Recording | RecordingError:
     try:
         return read_recording(path)
@@ -218,9 +195,9 @@ def read_recordings(paths: Sequence[Path], workers: int = 2) -> dict[Path, Recor
 
     A process crash inside librealsense costs only a retry of the files that were in flight.
     """
-    context = multiprocessing.get_context("spawn")  # never fork a process that has librealsense loaded
-
-    def pool_factory() -> ProcessPoolExecutor:
-        return ProcessPoolExecutor(max_workers=max(1, workers), mp_context=context)
-
-    return _read_with_retry(pool_factory, [Path(p) for p in paths])
+    paths = [Path(p) for p in paths]
+    results = map_isolated(_read_or_error, [(path,) for path in paths], workers)
+    return {
+        path: result if isinstance(result, Recording | RecordingError) else RecordingError(f"{path}: {result}")
+        for path, result in zip(paths, results, strict=True)
+    }

@@ -1,0 +1,59 @@
+"""Run work that touches librealsense in worker processes, so a crash costs a retry, not the caller.
+
+pyrealsense2 playback segfaults on roughly one file in 750 on these machines; a crashed worker
+breaks its whole pool, so the tasks that were in flight are retried once in a fresh pool.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+from collections.abc import Callable, Sequence
+from concurrent.futures import Future, ProcessPoolExecutor, as_completed
+from concurrent.futures.process import BrokenProcessPool
+from typing import Any, TypeVar
+
+Result = TypeVar("Result")
+ATTEMPTS = 2  # a task whose worker crashed is tried once more
+
+
+class WorkerCrashedError(RuntimeError):
+    """The worker process running a task died (twice) instead of returning."""
+
+
+def map_isolated(
+    function: Callable[..., Result],
+    tasks: Sequence[tuple[Any, ...]],
+    workers: int = 2,
+    progress: Callable[[int, int], None] | None = None,
+) -> list[Result | BaseException]:
+    """``function(*task)`` for every task in ``workers`` spawned processes, results in task order.
+
+    An exception raised by ``function`` is returned in its task's place; a task whose process
+    crashed twice gets a ``WorkerCrashedError``. ``progress(done, total)`` is called as tasks finish.
+    """
+    results: dict[int, Result | BaseException] = {}
+    pending = list(range(len(tasks)))
+    context = multiprocessing.get_context("spawn")  # never fork a process that may hold librealsense
+    for _attempt in range(ATTEMPTS):
+        if not pending:
+            break
+        crashed: list[int] = []
+        with ProcessPoolExecutor(max_workers=max(1, workers), mp_context=context) as pool:
+            futures: dict[Future[Result], int] = {pool.submit(function, *tasks[i]): i for i in pending}
+            for future in as_completed(futures):
+                index = futures[future]
+                try:
+                    results[index] = future.result()
+                except BrokenProcessPool:
+                    crashed.append(index)
+                    continue
+                except Exception as error:
+                    results[index] = error
+                if progress is not None:
+                    progress(len(results), len(tasks))
+        pending = sorted(crashed)
+    for index in pending:
+        results[index] = WorkerCrashedError(f"the worker process crashed twice running task {tasks[index]!r}")
+        if progress is not None:
+            progress(len(results), len(tasks))
+    return [results[i] for i in range(len(tasks))]

@@ -1,0 +1,107 @@
+"""The extrinsics document (DESIGN.md section 3): what ``booth calibrate --out`` writes and the API serves.
+
+This is a stable contract other systems parse: pydantic models validate it in both directions.
+Exports (the paper's ``calibrationFile.cfg``) are derived from it.
+"""
+
+from __future__ import annotations
+
+import json
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+
+from calibration.errors import CalibrationError
+from calibration.transforms import check_transform
+
+DOCUMENT_UNITS = "metres"
+
+
+class CameraExtrinsics(BaseModel):
+    """One camera's entry: its pose in the reference camera's frame and how well it is known."""
+
+    model_config = ConfigDict(extra="allow")
+
+    serial: str
+    row: int = Field(ge=1)
+    col: int = Field(ge=1)
+    T_reference_from_camera: list[list[float]]
+    depth_scale: float = 1.0
+    residual_mm: float | None = None
+    residual_deg: float | None = None
+    observations: int = Field(0, ge=0)
+
+    @field_validator("T_reference_from_camera")
+    @classmethod
+    def _rigid(cls, matrix: list[list[float]]) -> list[list[float]]:
+        try:
+            check_transform(matrix, "T_reference_from_camera")
+        except CalibrationError as error:
+            raise ValueError(str(error)) from error
+        return matrix
+
+    @property
+    def matrix(self) -> np.ndarray:
+        return np.asarray(self.T_reference_from_camera, dtype=np.float64)
+
+
+class ExtrinsicsDocument(BaseModel):
+    """A whole calibration: every calibrated camera, the metrics and where it came from."""
+
+    model_config = ConfigDict(extra="allow")
+
+    version: int = Field(0, ge=0)
+    created_at: str
+    reference_camera: str
+    units: str = DOCUMENT_UNITS
+    method: str
+    cameras: list[CameraExtrinsics]
+    metrics: dict[str, Any] = {}
+    source: dict[str, Any] = {}
+
+    def camera(self, serial: str) -> CameraExtrinsics:
+        for camera in self.cameras:
+            if camera.serial == serial:
+                return camera
+        raise KeyError(serial)
+
+    def transforms(self) -> dict[str, np.ndarray]:
+        """``T_reference_from_camera`` of every camera, as (4, 4) arrays."""
+        return {camera.serial: camera.matrix for camera in self.cameras}
+
+
+def utc_now_iso() -> str:
+    """The current time as the document's ``created_at`` (UTC, seconds, trailing Z)."""
+    return datetime.now(UTC).replace(microsecond=0).isoformat().replace("+00:00", "Z")
+
+
+def load_extrinsics(path: Path) -> ExtrinsicsDocument:
+    """Read and validate an extrinsics document; errors name the file and the field."""
+    try:
+        return ExtrinsicsDocument.model_validate_json(Path(path).read_text(encoding="utf-8"))
+    except FileNotFoundError as error:
+        raise CalibrationError(f"{path}: not found") from error
+    except ValidationError as error:
+        first = error.errors()[0]
+        where = ".".join(str(part) for part in first["loc"])
+        raise CalibrationError(f"{path}: {where}: {first['msg']}") from error
+
+
+def dump_extrinsics(document: ExtrinsicsDocument) -> str:
+    """The document as JSON text (indented, stable key order)."""
+    return json.dumps(document.model_dump(mode="json"), indent=2) + "\n"
+
+
+def to_calibmarker(document: ExtrinsicsDocument) -> str:
+    """The paper's ``calibrationFile.cfg``: ``idCam:k=serial`` and ``matCam:k=`` 16 row-major values.
+
+    Cameras are numbered from 0 in the document's order (top row first, pillar by pillar).
+    """
+    lines = [f"numCams={len(document.cameras)}"]
+    for index, camera in enumerate(document.cameras):
+        values = ",".join(f"{value:.9g}" for value in camera.matrix.ravel())
+        lines += [f"idCam:{index}={camera.serial}", f"matCam:{index}={values}"]
+    return "\n".join(lines) + "\n"
