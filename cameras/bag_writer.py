@@ -123,6 +123,14 @@ def _write_device(messages: _BagMessages, recording: Recording) -> None:
 
 
 def _write_stream_description(messages: _BagMessages, stream: VideoStream) -> None:
+    # the extrinsic is a static description, as in real files: written with the frames, a stream's
+    # first frame is lost when it is the file's first frame and the stream is played on its own
+    messages.put(
+        f"{stream.topic}/tf/0",
+        "geometry_msgs/msg/Transform",
+        STATIC_TIME_NS,
+        **_transform_fields(messages, stream.depth_to_stream),
+    )
     messages.put(
         f"{stream.topic}/info",
         "realsense_msgs/msg/StreamInfo",
@@ -185,18 +193,9 @@ def _write_frames(messages: _BagMessages, streams: Sequence[VideoStream]) -> Non
         key=lambda event: (event[0], event[1]),
     )
     first_stamp_ms = events[0][0] if events else 0.0
-    written_tf: set[str] = set()
     for stamp_ms, _, stream, number, image in events:
         time_ns = FIRST_FRAME_TIME_NS + round((stamp_ms - first_stamp_ms) * 1e6)
         _write_image(messages, stream, time_ns, stamp_ms, number, image)
-        if stream.topic not in written_tf:
-            messages.put(
-                f"{stream.topic}/tf/0",
-                "geometry_msgs/msg/Transform",
-                time_ns,
-                **_transform_fields(messages, stream.depth_to_stream),
-            )
-            written_tf.add(stream.topic)
 
 
 def _write_image(

@@ -9,8 +9,6 @@ does not expose it.
 from __future__ import annotations
 
 import multiprocessing
-import sqlite3
-import struct
 from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import asdict, dataclass
@@ -18,9 +16,9 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from rosbags.rosbag1 import Reader, ReaderError
 
 from calibration.camera_model import Intrinsics
+from cameras.container import container_facts
 from cameras.errors import RecordingError
 from cameras.playback import (
     RECORDING_SUFFIXES,
@@ -33,9 +31,6 @@ from cameras.playback import (
     rs_module,
 )
 from cameras.recording import DeviceInfo
-
-CDR_HEADER_BYTES = 4  # ROS2 CDR encapsulation header before the payload
-FILE_VERSION_TOPIC = "/file_version"
 
 
 @dataclass(frozen=True, slots=True)
@@ -98,33 +93,8 @@ def _intrinsics_dict(intrinsics: Intrinsics) -> dict[str, Any]:
     return {**asdict(intrinsics), "model": intrinsics.model.value, "coeffs": list(intrinsics.coeffs)}
 
 
-def _bag_file_version(path: Path) -> int | None:
-    try:
-        with Reader(path) as bag:
-            connections = [c for c in bag.connections if c.topic == FILE_VERSION_TOPIC]
-            for _, _, raw in bag.messages(connections=connections):
-                return int(struct.unpack("<I", raw[:4])[0])
-    except (ReaderError, OSError, struct.error) as error:
-        raise RecordingError(f"{path}: not a readable ROS1 bag: {error}") from error
-    return None
-
-
-def _db3_file_version(path: Path) -> int | None:
-    try:
-        with sqlite3.connect(f"file:{path}?mode=ro", uri=True) as database:
-            row = database.execute(
-                "SELECT m.data FROM messages m JOIN topics t ON m.topic_id = t.id WHERE t.name = ? LIMIT 1",
-                (FILE_VERSION_TOPIC,),
-            ).fetchone()
-    except sqlite3.DatabaseError as error:
-        raise RecordingError(f"{path}: not a readable ROS2 sqlite recording: {error}") from error
-    if row is None:
-        return None
-    return int(struct.unpack("<I", row[0][CDR_HEADER_BYTES : CDR_HEADER_BYTES + 4])[0])
-
-
 def _stream_summary(rs: Any, path: Path, playback: Any, sensor: Any, profile: Any) -> StreamSummary:
-    frames = play_stream(rs, path, playback, sensor, profile, keep_images=False)
+    frames = play_stream(rs, path, playback, sensor, profile, keep_images=False, expected=None)
     video = profile.is_video_stream_profile()
     size = profile.as_video_stream_profile() if video else None
     stamps = frames.timestamps_ms
@@ -149,7 +119,7 @@ def inspect_recording(path: Path) -> RecordingSummary:
     path = Path(path)
     if not path.is_file() or path.suffix not in RECORDING_SUFFIXES:
         raise RecordingError(f"{path}: no such .bag or .db3 recording")
-    file_version = _bag_file_version(path) if path.suffix == ".bag" else _db3_file_version(path)
+    file_version, _ = container_facts(path)
     rs = rs_module()
     device, playback = load_playback_device(rs, path)
     pairs = [(sensor, profile) for sensor in device.query_sensors() for profile in sensor.get_stream_profiles()]

@@ -1,7 +1,7 @@
 """Read a RealSense recording (``.bag`` or ``.db3``) into a Recording with pyrealsense2's playback.
 
-Each sensor is played on its own from the start of the file (``seek(0)``, sensor-level ``open``
-and ``start`` into a frame queue): on these machines that is lossless, where ``rs.pipeline``
+Each stream is played on its own from the start of the file (sensor-level ``open``, then pause,
+``seek(0)``, ``start`` into a frame queue, resume): on these machines that is lossless, where ``rs.pipeline``
 playback drops leading framesets and starting both sensors together loses frames. Playback can
 crash the process on rare files, so ``read_recordings`` reads in worker processes and retries once.
 """
@@ -18,13 +18,16 @@ import cv2
 import numpy as np
 
 from calibration.camera_model import Distortion, Intrinsics
+from cameras.container import container_facts
 from cameras.errors import RecordingError
 from cameras.isolation import map_isolated
 from cameras.recording import DeviceInfo, Recording, StreamFrames
 
 RECORDING_SUFFIXES = (".bag", ".db3")
 POLL_TIMEOUT_MS = 50  # short waits: non-real-time playback delivers frames as fast as we take them
+RESTART_GRACE_S = 1.0  # after seek(0) the playback may still report "stopped" until it restarts
 STREAM_TIMEOUT_S = 30.0  # a stream that has not ended by then is reported, not waited on forever
+PLAYBACK_ATTEMPTS = 4  # a stream that comes up short of the container's count is replayed
 QUEUE_CAPACITY = 4096  # frames per stream held before we copy them out; recordings are short bursts
 
 _COLOR_CONVERSIONS = {
@@ -96,36 +99,74 @@ def _image(frame: Any, format_name: str) -> np.ndarray:
     return pixels if conversion is None else cv2.cvtColor(pixels, conversion)
 
 
-def play_stream(
-    rs: Any, path: Path, playback: Any, sensor: Any, profile: Any, keep_images: bool = True
-) -> StreamFrames:
-    """Play one stream of a loaded recording from its start; images are kept only if ``keep_images``."""
+def _play_once(
+    rs: Any,
+    path: Path,
+    playback: Any,
+    sensor: Any,
+    profile: Any,
+    keep_images: bool,
+    frames: dict[tuple[int, float], np.ndarray | None],
+) -> str:
     format_name = enum_name(profile.format())
-    playback.seek(timedelta(0))
     queue = rs.frame_queue(QUEUE_CAPACITY, keep_frames=True)
     sensor.open(profile)
     sensor.start(queue)
-    images, stamps, numbers, domain = [], [], [], "hardware_clock"
-    deadline = time.monotonic() + STREAM_TIMEOUT_S
+    # rewinding after start is the order that lost no frame in our trials; it may deliver one
+    # twice, so frames are keyed by (frame number, timestamp)
+    playback.seek(timedelta(0))
+    domain, started = "hardware_clock", time.monotonic()
     try:
         while True:
             received, frame = queue.try_wait_for_frame(POLL_TIMEOUT_MS)
             if received:
-                if keep_images:
-                    images.append(_image(frame, format_name))
-                stamps.append(float(frame.get_timestamp()))
-                numbers.append(int(frame.get_frame_number()))
+                key = (int(frame.get_frame_number()), float(frame.get_timestamp()))
+                if key not in frames:
+                    frames[key] = _image(frame, format_name) if keep_images else None
                 domain = enum_name(frame.get_frame_timestamp_domain())
-            elif playback.current_status() == rs.playback_status.stopped:
-                break
-            elif time.monotonic() > deadline:
+            elif playback.current_status() == rs.playback_status.stopped and (
+                frames or time.monotonic() > started + RESTART_GRACE_S
+            ):
+                return domain
+            elif time.monotonic() > started + STREAM_TIMEOUT_S:
                 raise RecordingError(f"{path}: {profile.stream_name()} stream did not end within {STREAM_TIMEOUT_S} s")
     finally:
         sensor.stop()
         sensor.close()
-    if not keep_images:
-        images = [np.empty(0)] * len(stamps)  # counted, not kept
-    return StreamFrames(tuple(images), tuple(stamps), tuple(numbers), fps=int(profile.fps()), timestamp_domain=domain)
+
+
+def stream_key(profile: Any) -> str:
+    """The container's name of a stream (``"Depth_0"``, ``"Color_0"``, ``"Infrared_1"``)."""
+    return f"{enum_name(profile.stream_type()).capitalize()}_{profile.stream_index()}"
+
+
+def play_stream(
+    rs: Any, path: Path, playback: Any, sensor: Any, profile: Any, keep_images: bool = True, expected: int | None = None
+) -> StreamFrames:
+    """Play one stream of a loaded recording from its start; images are kept only if ``keep_images``.
+
+    With ``expected`` (the container's frame count) a playback that delivered fewer frames is
+    repeated, and a stream still short after ``PLAYBACK_ATTEMPTS`` raises RecordingError.
+    """
+    frames: dict[tuple[int, float], np.ndarray | None] = {}
+    domain = "hardware_clock"
+    for _attempt in range(PLAYBACK_ATTEMPTS if expected else 1):
+        domain = _play_once(rs, path, playback, sensor, profile, keep_images, frames)
+        if expected is None or len(frames) >= expected:
+            break
+    if expected is not None and len(frames) < expected:
+        raise RecordingError(
+            f"{path}: librealsense delivered {len(frames)} of the {expected} {profile.stream_name()} frames"
+        )
+    ordered = sorted(frames.items(), key=lambda item: (item[0][1], item[0][0]))
+    images = tuple(image if image is not None else np.empty(0) for _, image in ordered)
+    return StreamFrames(
+        images,
+        tuple(stamp for (_, stamp), _ in ordered),
+        tuple(number for (number, _), _ in ordered),
+        fps=int(profile.fps()),
+        timestamp_domain=domain,
+    )
 
 
 def load_playback_device(rs: Any, path: Path) -> tuple[Any, Any]:
@@ -166,9 +207,12 @@ def read_recording(path: Path) -> Recording:
     if depth is None:
         raise RecordingError(f"{path}: has no z16 depth stream")
     color = _find_profile(sensors, rs.stream.color, _COLOR_CONVERSIONS)
+    _, counts = container_facts(path)
     try:
-        depth_frames = play_stream(rs, path, playback, *depth)
-        color_frames = play_stream(rs, path, playback, *color) if color else None
+        depth_frames = play_stream(rs, path, playback, *depth, expected=counts.get(stream_key(depth[1])))
+        color_frames = (
+            play_stream(rs, path, playback, *color, expected=counts.get(stream_key(color[1]))) if color else None
+        )
         depth_scale = float(depth[0].as_depth_sensor().get_depth_scale())
     except RuntimeError as error:
         raise RecordingError(f"{path}: playback failed: {error}") from error

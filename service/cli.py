@@ -81,12 +81,77 @@ def _add_inspect(commands: argparse._SubParsersAction) -> None:
     parser.set_defaults(handler=_inspect)
 
 
+def _calibrate(args: argparse.Namespace) -> int:
+    from service.commands import calibrate_command  # noqa: PLC0415
+
+    return calibrate_command(Path(args.recordings), Path(args.out), args.method,
+                             Path(args.report) if args.report else None, args.workers, args.force)
+
+
+def _add_calibrate(commands: argparse._SubParsersAction) -> None:
+    parser = commands.add_parser(
+        "calibrate", help="calibrate a recording set and write the extrinsics document",
+        description="Find the cube in every recording, calibrate every camera and write the extrinsics "
+        "(exit status 1 only when no camera besides the reference could be calibrated).",
+    )
+    parser.add_argument("recordings", help="a recording-set folder (booth.toml + <position>/<serial>.bag|.db3)")
+    parser.add_argument("--out", required=True, help="extrinsics JSON to write")
+    parser.add_argument("--method", default="paper", choices=["paper"], help="calibration method (default: paper)")
+    parser.add_argument("--report", help="also write a Markdown report with plots into this folder")
+    parser.add_argument("--workers", type=int, default=2, help="worker processes (default: 2)")
+    parser.add_argument("--force", action="store_true", help="replace an existing --out file")
+    parser.set_defaults(handler=_calibrate)
+
+
+def _export(args: argparse.Namespace) -> int:
+    from service.commands import export_command  # noqa: PLC0415
+
+    return export_command(Path(args.extrinsics), args.format, Path(args.out) if args.out else None,
+                          Path(args.recordings) if args.recordings else None, args.workers)
+
+
+def _add_export(commands: argparse._SubParsersAction) -> None:
+    parser = commands.add_parser(
+        "export", help="export an extrinsics document (calibmarker .cfg, merged PLY)",
+        description="calibmarker: the paper's calibrationFile.cfg (idCam:k= serial, matCam:k= 16 row-major "
+        "values, k from 0). ply: the cube regions of a recording set merged with these extrinsics.",
+    )
+    parser.add_argument("extrinsics", help="an extrinsics JSON written by booth calibrate")
+    parser.add_argument("--format", required=True, choices=["calibmarker", "ply"])
+    parser.add_argument("--out", help="output file (calibmarker: default standard output; ply: required)")
+    parser.add_argument("--recordings", help="recording set whose cube regions to merge (ply only)")
+    parser.add_argument("--workers", type=int, default=2, help="worker processes (default: 2)")
+    parser.set_defaults(handler=_export)
+
+
+def _compare(args: argparse.Namespace) -> int:
+    from service.commands import compare_command  # noqa: PLC0415
+
+    return compare_command(Path(args.a), Path(args.b), Path(args.recordings), args.workers)
+
+
+def _add_compare(commands: argparse._SubParsersAction) -> None:
+    parser = commands.add_parser(
+        "compare", help="compare two calibrations on one recording set (paper Table 3)",
+        description="Per-camera change between two extrinsics documents, and the Hausdorff and Wasserstein "
+        "distances between the cube clouds they reconstruct from RECORDINGS.",
+    )
+    parser.add_argument("a", help="first extrinsics JSON")
+    parser.add_argument("b", help="second extrinsics JSON")
+    parser.add_argument("recordings", help="recording set to reconstruct")
+    parser.add_argument("--workers", type=int, default=2, help="worker processes (default: 2)")
+    parser.set_defaults(handler=_compare)
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The ``booth`` argument parser with all sub-commands."""
     parser = argparse.ArgumentParser(prog="booth", description="Calibrate a multi-camera RealSense booth.")
     commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     _add_synth(commands)
     _add_inspect(commands)
+    _add_calibrate(commands)
+    _add_export(commands)
+    _add_compare(commands)
     return parser
 
 

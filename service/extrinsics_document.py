@@ -15,6 +15,8 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 from calibration.errors import CalibrationError
+from calibration.metrics import GroupMetrics, Table1
+from calibration.result import CalibrationResult
 from calibration.transforms import check_transform
 
 DOCUMENT_UNITS = "metres"
@@ -105,3 +107,49 @@ def to_calibmarker(document: ExtrinsicsDocument) -> str:
         values = ",".join(f"{value:.9g}" for value in camera.matrix.ravel())
         lines += [f"idCam:{index}={camera.serial}", f"matCam:{index}={values}"]
     return "\n".join(lines) + "\n"
+
+
+def _group_dict(group: GroupMetrics) -> dict[str, Any]:
+    return {
+        "cameras": list(group.serials),
+        "positions": group.positions,
+        "position_error_mm": group.position_error_mm,
+        "angle_error_deg": group.angle_error_deg,
+        "edge_error_mm": group.edge_error_mm,
+        "plane_angle_error_deg": group.plane_angle_error_deg,
+    }
+
+
+def metrics_dict(table: Table1) -> dict[str, Any]:
+    """The paper's Table 1 as the document's ``metrics`` (``per_row``, ``inter_row``, ``total``)."""
+    return {
+        "per_row": {group.name: _group_dict(group) for group in table.rows},
+        "inter_row": {group.name: _group_dict(group) for group in table.row_pairs},
+        "total": _group_dict(table.total),
+    }
+
+
+def document_from_result(result: CalibrationResult, source: dict[str, Any], version: int = 0,
+                         created_at: str | None = None) -> ExtrinsicsDocument:
+    """The extrinsics document of a calibration; uncalibrated cameras are listed with their reasons."""
+    cameras = [
+        CameraExtrinsics(
+            serial=camera.serial, row=camera.row, col=camera.col,
+            T_reference_from_camera=np.asarray(camera.T_reference_from_camera).tolist(),
+            depth_scale=camera.depth_scale, residual_mm=camera.residual_mm, residual_deg=camera.residual_deg,
+            observations=camera.observations,
+        )
+        for camera in result.cameras
+    ]
+    return ExtrinsicsDocument(
+        version=version,
+        created_at=created_at or utc_now_iso(),
+        reference_camera=result.reference_camera,
+        method=result.method,
+        cameras=cameras,
+        metrics=metrics_dict(result.metrics),
+        source=source,
+        uncalibrated=[
+            {"serial": c.serial, "row": c.row, "col": c.col, "reason": c.reason} for c in result.uncalibrated
+        ],
+    )

@@ -107,3 +107,30 @@ def test_truncated_or_unindexed_bag_gives_an_error_naming_the_file(
 
     assert isinstance(results[cut], RecordingError)
     assert "cut.bag" in str(results[cut])
+
+
+@pytest.mark.parametrize("fmt", ["bag", "db3"])
+def test_every_frame_is_read_whichever_stream_comes_first(tmp_path: Path, rng: np.random.Generator, fmt: str) -> None:
+    """librealsense loses a stream's leading frame under some playback orders; the reader must not."""
+    from cameras.db3_writer import write_db3  # noqa: PLC0415
+
+    recording = make_recording(rng, frames=2)
+    colour_first = replace(
+        recording,
+        depth=replace(recording.depth, timestamps_ms=(1010.0, 1043.0)),
+        color=replace(recording.color, timestamps_ms=(1000.0, 1033.0)),
+    )
+    same_time = replace(
+        recording,
+        depth=replace(recording.depth, images=recording.depth.images[:1], timestamps_ms=(1000.0,), frame_numbers=(1,)),
+        color=replace(recording.color, images=recording.color.images[:1], timestamps_ms=(1000.0,), frame_numbers=(1,)),
+    )
+    writer = write_bag if fmt == "bag" else write_db3
+    for index, case in enumerate([colour_first, same_time] * 3):
+        path = tmp_path / f"{index}.{fmt}"
+        writer(path, case)
+        played = read_recording(path)
+        assert played.depth.timestamps_ms == pytest.approx(case.depth.timestamps_ms)
+        assert played.color.timestamps_ms == pytest.approx(case.color.timestamps_ms)
+        for got, want in zip(played.color.images, case.color.images, strict=True):
+            np.testing.assert_array_equal(got, want)

@@ -1,0 +1,525 @@
+"""The virtual booth's geometry: camera poses and calibrations, cube positions and the scene.
+
+World frame: z up, origin on the floor at the booth's centre, metres. Pillar ``col`` 1..4 stands at
+the floor corners counter-clockwise from (-x, -y); row 1 is the top row. Each camera's frame is its
+depth sensor's (librealsense: x right, y down, z forward). Cameras are mounted in portrait: the
+image's x axis (columns) points down in the world.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from enum import IntEnum
+from functools import lru_cache
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from calibration.camera_model import Distortion, Intrinsics, project
+from calibration.observation import CORNER_SIGNS, FACE_NORMALS_CUBE
+from calibration.transforms import apply_transform, invert_transform, make_transform
+from cameras.errors import CameraError
+from cameras.recording import DeviceInfo
+from cameras.virtual_booth.scenario import Scenario
+
+SERIAL_PREFIX = "21362207"  # a D415 serial prefix; row and column complete it
+DEVICE_NAME = "Intel RealSense D415"
+WORLD_UP = np.array([0.0, 0.0, 1.0])
+PILLAR_HALF_WIDTH_M = 0.04  # 80 mm aluminium profile
+PILLAR_HEIGHT_M = 2.2
+CEILING_HEIGHT_M = 2.4
+WALL_CLEARANCE_M = 0.12  # enclosure walls stand this far outside the pillars' centres
+MOUNT_INSET_M = 0.09  # bracket: optical centre this far from the pillar's centre, towards the booth axis
+# D415 housing (99 x 23 x 20 mm) in the depth frame: the depth origin (left imager) is 22.5 mm
+# from the housing's centre along the baseline, the front glass just ahead of the imager.
+HOUSING_CENTRE_DEPTH_M = np.array([0.0225, 0.0, -0.011])
+HOUSING_HALF_EXTENTS_M = np.array([0.0495, 0.0115, 0.010])
+FOCAL_JITTER = 0.004  # relative unit-to-unit spread of focal lengths
+PRINCIPAL_JITTER = 0.004  # unit-to-unit principal point spread, as a fraction of image width
+WHITE_BALANCE_SHARE = 1 / 3  # per-channel gain spread relative to the common exposure spread
+COLOR_ROTATION_MAX_DEG = 0.3  # factory depth-to-colour rotation is small
+SMOOTH_ERROR_ORDER = 2  # highest cosine order of the smooth depth error field (low frequency)
+MIN_FACE_COS = 0.17  # a face counts as seen when viewed at >= ~10 deg from grazing
+IMAGE_MARGIN_PX = 2  # a cube counts as in view when its corners are this far inside the image
+# Hard-mode clutter
+OCCLUDER_ALONG = (0.35, 0.55)  # occluding rod's place on the line from booth centre to a pillar
+OCCLUDER_ACROSS_M = 0.06  # and its sideways offset from that line
+DISTRACTOR_BOX_HALF_M = np.array([0.12, 0.08, 0.07])  # a green storage box on the floor
+DISTRACTOR_BOX_RADIUS_M = 0.68  # its distance from the booth axis, towards a long wall's middle
+DISTRACTOR_BOX_SHIFT_M = 0.03  # and its random shift along that wall
+DISTRACTOR_YAW_MAX_DEG = 15.0
+TOWEL_HALF_M = np.array([0.006, 0.17, 0.18])  # a green towel hung on a short wall
+TOWEL_GAP_M = 0.002  # between towel and wall
+TOWEL_SHIFT_M = 0.05  # random shift along the wall: further out, it is behind the cube for some views
+TOWEL_HEIGHT_M = (0.9, 1.4)  # centre height
+# The cube's marker: thin black curvy lines, the same physical cube in every scenario.
+MARKER_SEED = 2024
+MARKER_LINES_PER_FACE = 3
+MARKER_LINE_HALF_WIDTH_M = 0.0025
+
+
+class Material(IntEnum):
+    """Surface kinds; the renderer maps each to a colour."""
+
+    FLOOR = 0
+    WALL = 1
+    CEILING = 2
+    PILLAR = 3
+    HOUSING = 4
+    TRIPOD = 5
+    CUBE = 6
+    DISTRACTOR = 7
+    OCCLUDER = 8
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class Box:
+    """An oriented box: ``world_from_box`` (4, 4) places its centre, ``half_extents_m`` (3,).
+
+    ``inside`` boxes are seen from within (the enclosure); ``face_materials`` (6, in the order
+    +x, -x, +y, -y, +z, -z) override ``material`` per face; ``owner`` is the serial of the camera
+    the box houses (a camera does not see its own housing).
+    """
+
+    world_from_box: np.ndarray
+    half_extents_m: np.ndarray
+    material: Material
+    inside: bool = False
+    face_materials: tuple[Material, ...] | None = None
+    owner: str = ""
+
+    def corners_world(self) -> np.ndarray:
+        """Corners (8, 3) in the world frame, metres."""
+        return apply_transform(self.world_from_box, CORNER_SIGNS * self.half_extents_m)
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class Cylinder:
+    """A finite cylinder (no caps) from ``start_m`` to ``end_m`` (3,) world, radius in metres."""
+
+    start_m: np.ndarray
+    end_m: np.ndarray
+    radius_m: float
+    material: Material
+
+    def corners_world(self) -> np.ndarray:
+        """Corners (8, 3) of an axis-aligned box around the cylinder, world frame, metres."""
+        low = np.minimum(self.start_m, self.end_m) - self.radius_m
+        high = np.maximum(self.start_m, self.end_m) + self.radius_m
+        return low + (CORNER_SIGNS + 1) / 2 * (high - low)
+
+
+Primitive = Box | Cylinder
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class VirtualCamera:
+    """One virtual D415 with its true pose, calibration and faults.
+
+    ``world_from_depth`` (4, 4) is the true pose; ``color_from_depth`` (4, 4) maps depth-frame to
+    colour-frame points. Recorded depth = true depth x ``depth_scale_bias`` x (1 + smooth error),
+    the smooth error being ``sum c[i][j] cos(i pi u/(W-1)) cos(j pi v/(H-1))`` over depth pixels
+    (u, v) with ``smooth_error_coeffs`` c (zero mean over the image). ``color_gain`` multiplies R, G, B.
+    """
+
+    serial: str
+    row: int
+    col: int
+    device: DeviceInfo
+    world_from_depth: np.ndarray
+    depth_intrinsics: Intrinsics
+    color_intrinsics: Intrinsics
+    color_from_depth: np.ndarray
+    depth_scale_bias: float
+    smooth_error_coeffs: tuple[tuple[float, ...], ...]
+    color_gain: tuple[float, float, float]
+
+    @property
+    def world_from_color(self) -> np.ndarray:
+        """Pose (4, 4) of the colour sensor in the world."""
+        return self.world_from_depth @ invert_transform(self.color_from_depth)
+
+    def smooth_error(self, pixels: np.ndarray) -> np.ndarray:
+        """Relative depth error (N,) of the smooth field at depth pixels (N, 2) (column, row)."""
+        pixels = np.asarray(pixels, dtype=np.float64)
+        u = pixels[:, 0] / (self.depth_intrinsics.width - 1)
+        v = pixels[:, 1] / (self.depth_intrinsics.height - 1)
+        return smooth_error_field(self.smooth_error_coeffs, u, v)
+
+
+def smooth_error_field(coeffs: tuple[tuple[float, ...], ...], u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Evaluate ``sum c[i][j] cos(i pi u) cos(j pi v)`` at normalised coordinates in [0, 1].
+
+    ``u`` and ``v`` broadcast against each other (pass a column and a row for a whole image).
+    """
+    order = len(coeffs)
+    cos_u = [np.cos(i * np.pi * u) for i in range(order)]
+    cos_v = [np.cos(j * np.pi * v) for j in range(order)]
+    total = np.zeros(np.broadcast_shapes(np.shape(u), np.shape(v)))
+    for i in range(order):
+        for j in range(order):
+            if coeffs[i][j] != 0.0:
+                total = total + coeffs[i][j] * cos_u[i] * cos_v[j]
+    return total
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class CubePosition:
+    """One placement of the cube: ``name`` ``h<NN>-c<K>``, centre height above the floor in
+    metres, ``world_from_cube`` (4, 4) (cube frame of ``calibration.observation``, +z up), and the
+    serials of cameras that did not record it."""
+
+    name: str
+    height_index: int
+    capture: int
+    height_m: float
+    world_from_cube: np.ndarray
+    missing_serials: frozenset[str]
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class VirtualBooth:
+    """A booth instance: scenario, cameras (row-major, top row first), cube positions and the
+    static scene (enclosure, pillars, housings, clutter). Deterministic for its ``seed``."""
+
+    scenario: Scenario
+    seed: int
+    cameras: tuple[VirtualCamera, ...]
+    positions: tuple[CubePosition, ...]
+    static_scene: tuple[Primitive, ...]
+
+    @property
+    def rows(self) -> tuple[tuple[str, ...], ...]:
+        """Serials per row, top row first."""
+        return tuple(tuple(c.serial for c in self.cameras if c.row == row) for row in range(1, self.scenario.rows + 1))
+
+    @property
+    def reference_serial(self) -> str:
+        """The reference camera: row 1, column 1."""
+        return self.rows[0][0]
+
+    def camera(self, serial: str) -> VirtualCamera:
+        """The camera with this serial; ``CameraError`` if there is none."""
+        for camera in self.cameras:
+            if camera.serial == serial:
+                return camera
+        raise CameraError(f"virtual booth: no camera {serial!r}; cameras: {', '.join(self.rows[0])}, ...")
+
+    def position(self, name: str) -> CubePosition:
+        """The cube position with this name; ``CameraError`` if there is none."""
+        for position in self.positions:
+            if position.name == name:
+                return position
+        raise CameraError(f"virtual booth: no position {name!r}; positions: {self.positions[0].name}, ...")
+
+    def scene(self, position_name: str) -> tuple[Primitive, ...]:
+        """Every primitive in the booth with the cube and its tripod at this position."""
+        return self.static_scene + cube_and_tripod(self.scenario, self.position(position_name))
+
+    def reference_from_camera(self, serial: str) -> np.ndarray:
+        """True ``T_reference_from_camera`` (4, 4) of one camera."""
+        world_from_reference = self.camera(self.reference_serial).world_from_depth
+        return invert_transform(world_from_reference) @ self.camera(serial).world_from_depth
+
+    def sees_three_faces(self, serial: str, position_name: str) -> bool:
+        """True when the camera recorded this position with the whole cube in its depth image and
+        three faces turned towards it by at least ``MIN_FACE_COS`` (occluders not considered)."""
+        position = self.position(position_name)
+        if serial in position.missing_serials:
+            return False
+        camera = self.camera(serial)
+        depth_from_cube = invert_transform(camera.world_from_depth) @ position.world_from_cube
+        corners = apply_transform(depth_from_cube, CORNER_SIGNS * self.scenario.cube.edge_m / 2)
+        if np.any(corners[:, 2] <= 0):
+            return False
+        pixels = project(camera.depth_intrinsics, corners)
+        size = np.array([camera.depth_intrinsics.width, camera.depth_intrinsics.height])
+        if np.any(pixels < IMAGE_MARGIN_PX) or np.any(pixels > size - 1 - IMAGE_MARGIN_PX):
+            return False
+        return bool(np.count_nonzero(face_cosines(depth_from_cube, self.scenario.cube.edge_m) >= MIN_FACE_COS) == 3)
+
+    def ground_truth(self) -> dict[str, object]:
+        """JSON-serialisable truth: poses, cube poses, depth scales and faults (see module doc)."""
+        reference = self.camera(self.reference_serial)
+        reference_from_world = invert_transform(reference.world_from_depth)
+        serials = [c.serial for c in self.cameras]
+        return {
+            "scenario": self.scenario.name,
+            "seed": self.seed,
+            "units": "metres",
+            "reference_camera": self.reference_serial,
+            "rows": [list(row) for row in self.rows],
+            "cube_edge_m": self.scenario.cube.edge_m,
+            "T_reference_from_camera": {s: self.reference_from_camera(s).tolist() for s in serials},
+            "T_world_from_camera": {c.serial: c.world_from_depth.tolist() for c in self.cameras},
+            "T_world_from_cube": {p.name: p.world_from_cube.tolist() for p in self.positions},
+            "T_reference_from_cube": {
+                p.name: (reference_from_world @ p.world_from_cube).tolist() for p in self.positions
+            },
+            "depth_scale_true": {c.serial: 1.0 / c.depth_scale_bias for c in self.cameras},
+            "smooth_depth_error": {
+                "model": "sum c[i][j] cos(i pi u/(W-1)) cos(j pi v/(H-1)), relative, depth pixels",
+                "coeffs": {c.serial: [list(r) for r in c.smooth_error_coeffs] for c in self.cameras},
+            },
+            "missing": {p.name: sorted(p.missing_serials) for p in self.positions if p.missing_serials},
+            "three_face_views": {
+                p.name: [s for s in serials if self.sees_three_faces(s, p.name)] for p in self.positions
+            },
+        }
+
+
+def face_cosines(camera_from_cube: np.ndarray, edge_m: float) -> np.ndarray:
+    """Cosines (6,) between each face's outward normal and the direction from it to the camera."""
+    centres = apply_transform(camera_from_cube, FACE_NORMALS_CUBE * edge_m / 2)
+    normals = FACE_NORMALS_CUBE @ camera_from_cube[:3, :3].T
+    to_camera = -centres / np.linalg.norm(centres, axis=1, keepdims=True)
+    return np.einsum("ij,ij->i", normals, to_camera)
+
+
+# --------------------------------------------------------------------------------------------
+# Building
+
+
+def build_booth(scenario: Scenario, seed: int) -> VirtualBooth:
+    """Build the booth for a scenario: perturbed camera poses, per-unit calibrations and faults,
+    cube positions and clutter. The same seed always gives the same booth."""
+    rng = np.random.default_rng(seed)
+    cameras = tuple(
+        _build_camera(scenario, row, col, rng)
+        for row in range(1, scenario.rows + 1)
+        for col in range(1, scenario.cameras_per_row + 1)
+    )
+    positions = _build_positions(scenario, [c.serial for c in cameras], rng)
+    static = _enclosure(scenario) + _pillars(scenario) + _housings(cameras) + _clutter(scenario, rng)
+    return VirtualBooth(scenario=scenario, seed=seed, cameras=cameras, positions=positions, static_scene=static)
+
+
+def pillar_xy(scenario: Scenario, col: int) -> np.ndarray:
+    """Floor position (2,) of pillar ``col`` (1..4), counter-clockwise from (-x, -y), metres."""
+    signs = ((-1, -1), (1, -1), (1, 1), (-1, 1))[col - 1]
+    return np.array(signs, dtype=np.float64) * np.asarray(scenario.booth_size_m) / 2
+
+
+def _build_camera(scenario: Scenario, row: int, col: int, rng: np.random.Generator) -> VirtualCamera:
+    serial = f"{SERIAL_PREFIX}{row:02d}{col:02d}"
+    world_from_depth = _camera_pose(scenario, row, col, rng)
+    depth = scenario.depth
+    depth_intrinsics = _intrinsics(depth.width, depth.height, depth.hfov_deg, Distortion.NONE, (0.0,) * 5, rng)
+    color = scenario.color
+    color_intrinsics = _intrinsics(color.width, color.height, color.hfov_deg, color.distortion, color.coeffs, rng)
+    noise = scenario.noise
+    return VirtualCamera(
+        serial=serial,
+        row=row,
+        col=col,
+        device=DeviceInfo(serial=serial, name=DEVICE_NAME),
+        world_from_depth=world_from_depth,
+        depth_intrinsics=depth_intrinsics,
+        color_intrinsics=color_intrinsics,
+        color_from_depth=_color_from_depth(scenario.color.offset_m, rng),
+        depth_scale_bias=float(1 + rng.uniform(-1, 1) * noise.depth_scale_bias_max),
+        smooth_error_coeffs=_smooth_error_coeffs(noise.smooth_error_rms, rng),
+        color_gain=_color_gain(noise.color_gain_max, rng),
+    )
+
+
+def _color_gain(gain_max: float, rng: np.random.Generator) -> tuple[float, float, float]:
+    exposure = 1 + rng.uniform(-1, 1) * gain_max
+    balance = 1 + rng.uniform(-1, 1, 3) * gain_max * WHITE_BALANCE_SHARE
+    return (float(exposure * balance[0]), float(exposure * balance[1]), float(exposure * balance[2]))
+
+
+def _camera_pose(scenario: Scenario, row: int, col: int, rng: np.random.Generator) -> np.ndarray:
+    pillar = pillar_xy(scenario, col)
+    inward = -pillar / np.linalg.norm(pillar)
+    height_m = scenario.row_heights_m[row - 1]
+    position = np.append(pillar + inward * MOUNT_INSET_M, height_m)
+    target = np.array([0.0, 0.0, _aim_height(scenario, height_m, float(np.linalg.norm(position[:2])))])
+    forward = (target - position) / np.linalg.norm(target - position)
+    down = -WORLD_UP + forward * forward[2]  # world down, made orthogonal to the optical axis
+    x_axis = down / np.linalg.norm(down)  # portrait: image columns run down the world
+    nominal = np.column_stack([x_axis, np.cross(forward, x_axis), forward])
+    perturbation = scenario.perturbation
+    tilt = Rotation.from_rotvec(_random_unit(rng) * np.radians(rng.uniform(0, perturbation.angle_deg)))
+    offset = rng.uniform(-perturbation.position_m, perturbation.position_m, 3)
+    return make_transform(nominal @ tilt.as_matrix(), position + offset)
+
+
+def _aim_height(scenario: Scenario, camera_height_m: float, distance_m: float) -> float:
+    # Aim half-way (in angle) between the lowest and highest cube extents, so all heights fit.
+    half_edge = scenario.cube.edge_m / 2
+    low = np.arctan2(min(scenario.cube.heights_m) - half_edge - camera_height_m, distance_m)
+    high = np.arctan2(max(scenario.cube.heights_m) + half_edge - camera_height_m, distance_m)
+    return float(camera_height_m + distance_m * np.tan((low + high) / 2))
+
+
+def _random_unit(rng: np.random.Generator) -> np.ndarray:
+    vector = rng.normal(size=3)
+    return vector / np.linalg.norm(vector)
+
+
+def _intrinsics(
+    width: int,
+    height: int,
+    hfov_deg: float,
+    model: Distortion,
+    coeffs: tuple[float, float, float, float, float],
+    rng: np.random.Generator,
+) -> Intrinsics:
+    focal = width / 2 / np.tan(np.radians(hfov_deg) / 2)
+    return Intrinsics(
+        width=width,
+        height=height,
+        fx=float(focal * (1 + rng.normal(0, FOCAL_JITTER))),
+        fy=float(focal * (1 + rng.normal(0, FOCAL_JITTER))),
+        ppx=float((width - 1) / 2 + rng.normal(0, PRINCIPAL_JITTER * width)),
+        ppy=float((height - 1) / 2 + rng.normal(0, PRINCIPAL_JITTER * width)),
+        model=model,
+        coeffs=coeffs,
+    )
+
+
+def _color_from_depth(offset_m: float, rng: np.random.Generator) -> np.ndarray:
+    rotation = Rotation.from_rotvec(_random_unit(rng) * np.radians(rng.uniform(0, COLOR_ROTATION_MAX_DEG)))
+    depth_from_color = make_transform(rotation, [offset_m, 0.0, 0.0])
+    return invert_transform(depth_from_color)
+
+
+def _smooth_error_coeffs(rms: float, rng: np.random.Generator) -> tuple[tuple[float, ...], ...]:
+    size = SMOOTH_ERROR_ORDER + 1
+    order_sum = np.add.outer(np.arange(size), np.arange(size))
+    coeffs = rng.normal(size=(size, size)) / (1 + order_sum)  # favour the lowest frequencies
+    coeffs[0, 0] = 0.0  # zero mean: the mean error is the scale bias, kept apart
+    # cos(i pi u) over [0, 1] has mean square 1 for i = 0 and 1/2 otherwise, and the terms are orthogonal
+    weights = np.where(np.arange(size) == 0, 1.0, 0.5)
+    current = np.sqrt(np.sum(coeffs**2 * np.outer(weights, weights)))
+    coeffs *= rms / current
+    return tuple(tuple(float(c) for c in row) for row in coeffs)
+
+
+def _build_positions(scenario: Scenario, serials: list[str], rng: np.random.Generator) -> tuple[CubePosition, ...]:
+    cube = scenario.cube
+    positions = []
+    for height_index, height_m in enumerate(cube.heights_m, start=1):
+        for capture in range(1, cube.captures_per_height + 1):
+            xy = rng.uniform(-cube.xy_jitter_m, cube.xy_jitter_m, 2)
+            yaw = np.radians(rng.uniform(-cube.yaw_jitter_deg, cube.yaw_jitter_deg))
+            missing = frozenset(s for s in serials if rng.uniform() < scenario.hard.missing_fraction)
+            positions.append(
+                CubePosition(
+                    name=f"h{height_index:02d}-c{capture}",
+                    height_index=height_index,
+                    capture=capture,
+                    height_m=height_m,
+                    world_from_cube=make_transform(Rotation.from_euler("z", yaw), [xy[0], xy[1], height_m]),
+                    missing_serials=missing,
+                )
+            )
+    return tuple(positions)
+
+
+# --------------------------------------------------------------------------------------------
+# Scene
+
+
+def _enclosure(scenario: Scenario) -> tuple[Primitive, ...]:
+    half = np.append(np.asarray(scenario.booth_size_m) / 2 + WALL_CLEARANCE_M, CEILING_HEIGHT_M / 2)
+    wall = Material.WALL
+    return (
+        Box(
+            world_from_box=make_transform(np.eye(3), [0.0, 0.0, CEILING_HEIGHT_M / 2]),
+            half_extents_m=half,
+            material=wall,
+            inside=True,
+            face_materials=(wall, wall, wall, wall, Material.CEILING, Material.FLOOR),
+        ),
+    )
+
+
+def _pillars(scenario: Scenario) -> tuple[Primitive, ...]:
+    half = np.array([PILLAR_HALF_WIDTH_M, PILLAR_HALF_WIDTH_M, PILLAR_HEIGHT_M / 2])
+    return tuple(
+        Box(make_transform(np.eye(3), np.append(pillar_xy(scenario, col), PILLAR_HEIGHT_M / 2)), half, Material.PILLAR)
+        for col in range(1, scenario.cameras_per_row + 1)
+    )
+
+
+def _housings(cameras: tuple[VirtualCamera, ...]) -> tuple[Primitive, ...]:
+    depth_from_housing = make_transform(np.eye(3), HOUSING_CENTRE_DEPTH_M)
+    return tuple(
+        Box(c.world_from_depth @ depth_from_housing, HOUSING_HALF_EXTENTS_M, Material.HOUSING, owner=c.serial)
+        for c in cameras
+    )
+
+
+def _clutter(scenario: Scenario, rng: np.random.Generator) -> tuple[Primitive, ...]:
+    hard = scenario.hard
+    clutter: list[Primitive] = []
+    for col in rng.permutation(np.arange(1, scenario.cameras_per_row + 1))[: hard.occluders]:
+        pillar = pillar_xy(scenario, int(col))
+        across = np.array([-pillar[1], pillar[0]]) / np.linalg.norm(pillar)
+        foot = pillar * rng.uniform(*OCCLUDER_ALONG) + across * rng.uniform(-OCCLUDER_ACROSS_M, OCCLUDER_ACROSS_M)
+        clutter.append(
+            Cylinder(np.append(foot, 0.0), np.append(foot, CEILING_HEIGHT_M), hard.occluder_radius_m, Material.OCCLUDER)
+        )
+    if hard.distractor:
+        clutter.extend(_distractors(scenario, rng))
+    return tuple(clutter)
+
+
+def _distractors(scenario: Scenario, rng: np.random.Generator) -> list[Primitive]:
+    # Both stand towards the middle of a wall, away from the diagonals the cameras look along, so
+    # they are in view but never behind the cube: a box on the floor and a towel hung low.
+    box_side = rng.choice([-1.0, 1.0])
+    box_centre = [
+        rng.uniform(-DISTRACTOR_BOX_SHIFT_M, DISTRACTOR_BOX_SHIFT_M),
+        box_side * DISTRACTOR_BOX_RADIUS_M,
+        DISTRACTOR_BOX_HALF_M[2],
+    ]
+    box_yaw = Rotation.from_euler("z", rng.uniform(-DISTRACTOR_YAW_MAX_DEG, DISTRACTOR_YAW_MAX_DEG), degrees=True)
+    wall_x = rng.choice([-1.0, 1.0]) * (scenario.booth_size_m[0] / 2 + WALL_CLEARANCE_M - TOWEL_HALF_M[0] - TOWEL_GAP_M)
+    towel_centre = [wall_x, rng.uniform(-TOWEL_SHIFT_M, TOWEL_SHIFT_M), rng.uniform(*TOWEL_HEIGHT_M)]
+    return [
+        Box(make_transform(box_yaw, box_centre), DISTRACTOR_BOX_HALF_M, Material.DISTRACTOR),
+        Box(make_transform(np.eye(3), towel_centre), TOWEL_HALF_M, Material.DISTRACTOR),
+    ]
+
+
+def cube_and_tripod(scenario: Scenario, position: CubePosition) -> tuple[Primitive, ...]:
+    """The cube (a ``Material.CUBE`` box) and its tripod at one position."""
+    edge, tripod = scenario.cube.edge_m, scenario.tripod
+    centre = position.world_from_cube[:3, 3]
+    yaw = np.arctan2(position.world_from_cube[1, 0], position.world_from_cube[0, 0])
+    floor_under = np.array([centre[0], centre[1], 0.0])
+    hub = np.array([centre[0], centre[1], tripod.leg_top_m])
+    parts: list[Primitive] = [
+        Box(position.world_from_cube, np.full(3, edge / 2), Material.CUBE),
+        Cylinder(floor_under, centre - WORLD_UP * edge / 2, tripod.column_radius_m, Material.TRIPOD),
+    ]
+    if tripod.rod_above_m > 0:
+        rod_top = centre + WORLD_UP * (edge / 2 + tripod.rod_above_m)
+        parts.append(Cylinder(centre, rod_top, tripod.rod_radius_m, Material.TRIPOD))
+    for k in range(3):
+        angle = yaw + k * 2 * np.pi / 3
+        foot = floor_under + tripod.leg_spread_m * np.array([np.cos(angle), np.sin(angle), 0.0])
+        parts.append(Cylinder(hub, foot, tripod.leg_radius_m, Material.TRIPOD))
+    return tuple(parts)
+
+
+@lru_cache(maxsize=1)
+def marker_lines() -> np.ndarray:
+    """The cube marker's curves: (6 faces, lines, 5) rows of (axis, offset_m, amplitude_m,
+    wavenumber_rad_per_m, phase_rad): a line follows ``w = offset + amplitude sin(k s + phase)``
+    in the face's 2-D coordinates, where ``axis`` 0 means w is the face's first coordinate."""
+    rng = np.random.default_rng(MARKER_SEED)
+    shape = (len(FACE_NORMALS_CUBE), MARKER_LINES_PER_FACE)
+    return np.stack(
+        [
+            rng.integers(0, 2, shape).astype(np.float64),
+            rng.uniform(-0.08, 0.08, shape),
+            rng.uniform(0.01, 0.03, shape),
+            rng.uniform(12.0, 30.0, shape),
+            rng.uniform(0, 2 * np.pi, shape),
+        ],
+        axis=-1,
+    )

@@ -1,0 +1,401 @@
+"""Virtual-booth scenarios: what the booth looks like and how its cameras misbehave.
+
+A scenario is a TOML (or JSON) file. It is validated with pydantic at the edge (unknown keys are
+errors that name the key) and converted, in one place, into the frozen dataclasses below. A file
+may start from another scenario with ``base = "standard"`` and override only some fields.
+"""
+
+from __future__ import annotations
+
+import json
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+
+from calibration.camera_model import Distortion
+from cameras.errors import ScenarioError
+
+SCENARIO_DIR = Path(__file__).parent / "scenarios"
+SCENARIO_SUFFIXES = (".toml", ".json")
+PILLARS = 4  # the booth has one pillar per floor corner and one camera per pillar in each row
+MAX_BASE_DEPTH = 8  # ``base`` chains longer than this are surely a cycle
+
+
+# --------------------------------------------------------------------------------------------
+# Domain values (inside)
+
+
+@dataclass(frozen=True, slots=True)
+class DepthStream:
+    """Depth (z16) stream: image size in pixels, horizontal field of view in the sensor's own
+    (landscape) orientation, frame rate, and the size of one depth unit in metres."""
+
+    width: int
+    height: int
+    hfov_deg: float
+    fps: int
+    depth_units_m: float
+
+
+@dataclass(frozen=True, slots=True)
+class ColorStream:
+    """Colour (rgb8) stream: size, field of view, frame rate, lens distortion (librealsense's
+    ``(k1, k2, p1, p2, k3)``) and the colour sensor's offset from the depth origin along +x."""
+
+    width: int
+    height: int
+    hfov_deg: float
+    fps: int
+    distortion: Distortion
+    coeffs: tuple[float, float, float, float, float]
+    offset_m: float
+
+
+@dataclass(frozen=True, slots=True)
+class Noise:
+    """Sensor faults.
+
+    ``depth_sigma_at_1m_m``: depth noise std at 1 m (grows with z^2). ``hole_fraction``: share of
+    pixels without depth (blobs of about ``hole_blob_px`` pixels plus a little salt noise).
+    ``flying_pixel_fraction``: share of depth-discontinuity pixels given an interpolated depth.
+    ``smooth_error_rms``: RMS over the image of the fixed multiplicative depth error field.
+    ``depth_scale_bias_max``: per-camera scale bias drawn in ``1 +- max``. ``color_sigma``: colour
+    noise std in 8-bit levels. ``color_gain_max``: per-camera exposure gain drawn in ``1 +- max``,
+    times a per-channel white-balance error a third as large.
+    """
+
+    depth_sigma_at_1m_m: float
+    hole_fraction: float
+    hole_blob_px: float
+    flying_pixel_fraction: float
+    smooth_error_rms: float
+    depth_scale_bias_max: float
+    color_sigma: float
+    color_gain_max: float
+
+
+@dataclass(frozen=True, slots=True)
+class Perturbation:
+    """How far each camera's mount is off its nominal pose: up to ``position_m`` per axis and a
+    rotation of up to ``angle_deg`` about a random axis."""
+
+    position_m: float
+    angle_deg: float
+
+
+@dataclass(frozen=True, slots=True)
+class Cube:
+    """The calibration cube's placements: edge length, centre heights above the floor (one per
+    height index), captures per height, and the random xy offset and yaw of each capture."""
+
+    edge_m: float
+    heights_m: tuple[float, ...]
+    captures_per_height: int
+    xy_jitter_m: float
+    yaw_jitter_deg: float
+
+
+@dataclass(frozen=True, slots=True)
+class Tripod:
+    """The tripod holding the cube: a column under the cube, a thin rod sticking out of its top
+    face, and three legs from ``leg_top_m`` above the floor to ``leg_spread_m`` from the column."""
+
+    column_radius_m: float
+    rod_radius_m: float
+    rod_above_m: float
+    leg_radius_m: float
+    leg_top_m: float
+    leg_spread_m: float
+
+
+@dataclass(frozen=True, slots=True)
+class HardExtras:
+    """Hard-mode clutter: ``occluders`` thin vertical rods between the cube and some pillars, a
+    green ``distractor`` (a box on the floor and a towel on a wall), and the share of
+    (camera, position) pairs that were not recorded."""
+
+    occluders: int
+    occluder_radius_m: float
+    distractor: bool
+    missing_fraction: float
+
+
+@dataclass(frozen=True, slots=True)
+class Scenario:
+    """A complete virtual booth: layout, streams, faults and cube protocol. Metres and degrees.
+
+    ``row_heights_m`` gives the camera height of each row, top row first; ``booth_size_m`` is the
+    (x, y) floor size between the pillars' centres.
+    """
+
+    name: str
+    description: str
+    rows: int
+    cameras_per_row: int
+    row_heights_m: tuple[float, ...]
+    booth_size_m: tuple[float, float]
+    frames_per_position: int
+    depth: DepthStream
+    color: ColorStream
+    noise: Noise
+    perturbation: Perturbation
+    cube: Cube
+    tripod: Tripod
+    hard: HardExtras
+
+    @property
+    def positions_count(self) -> int:
+        """Number of cube positions (heights x captures per height)."""
+        return len(self.cube.heights_m) * self.cube.captures_per_height
+
+
+# --------------------------------------------------------------------------------------------
+# Schema (edge)
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class _DepthModel(_Strict):
+    width: int = Field(gt=0)
+    height: int = Field(gt=0)
+    hfov_deg: float = Field(gt=0, lt=180)
+    fps: int = Field(gt=0)
+    depth_units_m: float = Field(default=0.001, gt=0)
+
+
+class _ColorModel(_Strict):
+    width: int = Field(gt=0)
+    height: int = Field(gt=0)
+    hfov_deg: float = Field(gt=0, lt=180)
+    fps: int = Field(gt=0)
+    distortion: Literal["brown_conrady", "none"] = "brown_conrady"
+    coeffs: tuple[float, float, float, float, float] = (0.0, 0.0, 0.0, 0.0, 0.0)
+    offset_m: float = Field(default=0.015, ge=0, lt=0.2)
+
+    @field_validator("coeffs")
+    @classmethod
+    def _small(cls, coeffs: tuple[float, ...]) -> tuple[float, ...]:
+        # the renderer's culling margin and librealsense's iterative inversion assume mild lenses
+        if max(abs(c) for c in coeffs) > 0.2:
+            raise ValueError("each coefficient must be within +-0.2")
+        return coeffs
+
+
+class _NoiseModel(_Strict):
+    depth_sigma_at_1m_m: float = Field(ge=0, lt=0.05)
+    hole_fraction: float = Field(ge=0, lt=0.5)
+    hole_blob_px: float = Field(gt=0)
+    flying_pixel_fraction: float = Field(ge=0, le=1)
+    smooth_error_rms: float = Field(ge=0, lt=0.05)
+    depth_scale_bias_max: float = Field(ge=0, lt=0.1)
+    color_sigma: float = Field(ge=0, lt=50)
+    color_gain_max: float = Field(ge=0, lt=0.5)
+
+
+class _PerturbationModel(_Strict):
+    position_m: float = Field(ge=0, lt=0.2)
+    angle_deg: float = Field(ge=0, lt=15)
+
+
+class _CubeModel(_Strict):
+    edge_m: float = Field(gt=0, lt=1)
+    heights_m: tuple[float, ...] = Field(min_length=1)
+    captures_per_height: int = Field(gt=0, lt=100)
+    xy_jitter_m: float = Field(ge=0, lt=0.3)
+    yaw_jitter_deg: float = Field(ge=0, le=45)
+
+    @field_validator("heights_m")
+    @classmethod
+    def _positive(cls, heights: tuple[float, ...]) -> tuple[float, ...]:
+        if min(heights) <= 0:
+            raise ValueError("every height must be > 0")
+        return heights
+
+
+class _TripodModel(_Strict):
+    column_radius_m: float = Field(gt=0, lt=0.1)
+    rod_radius_m: float = Field(gt=0, lt=0.1)
+    rod_above_m: float = Field(ge=0, lt=1)
+    leg_radius_m: float = Field(gt=0, lt=0.1)
+    leg_top_m: float = Field(gt=0, lt=1)
+    leg_spread_m: float = Field(gt=0, lt=0.7)
+
+
+class _HardModel(_Strict):
+    occluders: int = Field(default=0, ge=0, le=PILLARS)
+    occluder_radius_m: float = Field(default=0.01, gt=0, lt=0.1)
+    distractor: bool = False
+    missing_fraction: float = Field(default=0.0, ge=0, lt=0.5)
+
+
+class _ScenarioModel(_Strict):
+    name: str = Field(min_length=1)
+    description: str = ""
+    rows: int = Field(gt=0, lt=10)
+    cameras_per_row: int
+    row_heights_m: tuple[float, ...]
+    booth_size_m: tuple[float, float]
+    frames_per_position: int = Field(gt=0, lt=100)
+    depth: _DepthModel
+    color: _ColorModel
+    noise: _NoiseModel
+    perturbation: _PerturbationModel
+    cube: _CubeModel
+    tripod: _TripodModel
+    hard: _HardModel = _HardModel()
+
+    @field_validator("cameras_per_row")
+    @classmethod
+    def _one_per_pillar(cls, count: int) -> int:
+        if count != PILLARS:
+            raise ValueError(f"must be {PILLARS} (one camera per pillar)")
+        return count
+
+    @field_validator("row_heights_m")
+    @classmethod
+    def _one_per_row(cls, heights: tuple[float, ...], info: Any) -> tuple[float, ...]:
+        rows = info.data.get("rows")
+        if rows is not None and len(heights) != rows:
+            raise ValueError(f"must give one height per row ({rows} rows, {len(heights)} heights)")
+        if list(heights) != sorted(heights, reverse=True) or min(heights) <= 0:
+            raise ValueError("must be > 0 and listed top row first (decreasing)")
+        return heights
+
+    @field_validator("booth_size_m")
+    @classmethod
+    def _floor(cls, size: tuple[float, float]) -> tuple[float, float]:
+        if min(size) <= 0.5:
+            raise ValueError("both sides must be > 0.5 m")
+        return size
+
+
+# --------------------------------------------------------------------------------------------
+# Loading
+
+
+def available_scenarios() -> tuple[str, ...]:
+    """Names of the scenarios bundled with the package, sorted."""
+    return tuple(sorted(path.stem for path in SCENARIO_DIR.glob("*.toml")))
+
+
+def load_scenario(name_or_path: str | Path) -> Scenario:
+    """Load a bundled scenario by name ("standard", "quick", "hard") or a .toml/.json file.
+
+    Raises ``ScenarioError`` for an unknown name (listing the available ones), an unreadable file,
+    or an invalid or unknown field (named, e.g. ``field 'depth.width': must be > 0``).
+    """
+    path = _resolve(name_or_path)
+    raw = _read_with_base(path, depth=0)
+    raw.setdefault("name", path.stem)
+    try:
+        model = _ScenarioModel.model_validate(raw)
+    except ValidationError as error:
+        raise ScenarioError(f"scenario {path.name}: {_describe(error)}") from error
+    return _to_scenario(model)
+
+
+def _resolve(name_or_path: str | Path) -> Path:
+    candidate = Path(name_or_path)
+    if candidate.suffix in SCENARIO_SUFFIXES or candidate.parent != Path("."):
+        if not candidate.is_file():
+            raise ScenarioError(f"scenario file {candidate} does not exist")
+        return candidate
+    bundled = SCENARIO_DIR / f"{candidate.name}.toml"
+    if not bundled.is_file():
+        raise ScenarioError(f"unknown scenario {str(name_or_path)!r}; available: {', '.join(available_scenarios())}")
+    return bundled
+
+
+def _read(path: Path) -> dict[str, Any]:
+    try:
+        text = path.read_text(encoding="utf-8")
+        data = json.loads(text) if path.suffix == ".json" else tomllib.loads(text)
+    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError, json.JSONDecodeError) as error:
+        raise ScenarioError(f"scenario {path.name}: cannot read: {error}") from error
+    if not isinstance(data, dict):
+        raise ScenarioError(f"scenario {path.name}: top level must be a table")
+    return data
+
+
+def _read_with_base(path: Path, depth: int) -> dict[str, Any]:
+    data = _read(path)
+    base = data.pop("base", None)
+    if base is None:
+        return data
+    if not isinstance(base, str):
+        raise ScenarioError(f"scenario {path.name}: field 'base': must be a scenario name or path")
+    if depth >= MAX_BASE_DEPTH:
+        raise ScenarioError(f"scenario {path.name}: field 'base': chain is too long (a cycle?)")
+    reference = Path(base)
+    is_file = reference.suffix in SCENARIO_SUFFIXES or reference.parent != Path(".")
+    try:
+        base_path = _resolve(path.parent / reference if is_file else base)  # a path is relative to this file
+    except ScenarioError as error:
+        raise ScenarioError(f"scenario {path.name}: field 'base': {error}") from error
+    merged = _read_with_base(base_path, depth + 1)
+    merged.pop("name", None)  # the derived scenario is named after itself, not its base
+    return _merge(merged, data)
+
+
+def _merge(base: dict[str, Any], override: dict[str, Any]) -> dict[str, Any]:
+    merged = dict(base)
+    for key, value in override.items():
+        if isinstance(value, dict) and isinstance(merged.get(key), dict):
+            merged[key] = _merge(merged[key], value)
+        else:
+            merged[key] = value
+    return merged
+
+
+def _describe(error: ValidationError) -> str:
+    first = error.errors()[0]
+    location = "".join(f"[{part}]" if isinstance(part, int) else f".{part}" for part in first["loc"]).lstrip(".")
+    return f"field '{location}': {_message(first)}"
+
+
+def _message(detail: Any) -> str:
+    context = detail.get("ctx", {})
+    messages = {
+        "extra_forbidden": "unknown field",
+        "missing": "is required",
+        "greater_than": f"must be > {context.get('gt')}",
+        "greater_than_equal": f"must be >= {context.get('ge')}",
+        "less_than": f"must be < {context.get('lt')}",
+        "less_than_equal": f"must be <= {context.get('le')}",
+    }
+    if detail["type"] in messages:
+        return messages[detail["type"]]
+    return str(detail["msg"]).removeprefix("Value error, ")
+
+
+def _to_scenario(model: _ScenarioModel) -> Scenario:
+    color = model.color
+    return Scenario(
+        name=model.name,
+        description=model.description,
+        rows=model.rows,
+        cameras_per_row=model.cameras_per_row,
+        row_heights_m=tuple(model.row_heights_m),
+        booth_size_m=(model.booth_size_m[0], model.booth_size_m[1]),
+        frames_per_position=model.frames_per_position,
+        depth=DepthStream(**model.depth.model_dump()),
+        color=ColorStream(
+            width=color.width,
+            height=color.height,
+            hfov_deg=color.hfov_deg,
+            fps=color.fps,
+            distortion=Distortion(color.distortion),
+            coeffs=color.coeffs,
+            offset_m=color.offset_m,
+        ),
+        noise=Noise(**model.noise.model_dump()),
+        perturbation=Perturbation(**model.perturbation.model_dump()),
+        cube=Cube(**model.cube.model_dump()),
+        tripod=Tripod(**model.tripod.model_dump()),
+        hard=HardExtras(**model.hard.model_dump()),
+    )

@@ -1,0 +1,116 @@
+"""The work behind ``booth calibrate``, ``booth export`` and ``booth compare`` (the CLI only parses)."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from calibration.features import FeatureParams
+from calibration.metrics import ground_truth_errors, hausdorff_distance, wasserstein_distance
+from calibration.observation import CubeObservation
+from calibration.transforms import rotation_angle_deg, translation_distance_m
+from cameras.errors import CameraError
+from cameras.recording_set import GROUND_TRUTH_FILE, load_ground_truth, open_recording_set
+from service.exports import merged_cube_cloud, write_ply, write_text_atomically
+from service.extrinsics_document import (
+    ExtrinsicsDocument,
+    document_from_result,
+    dump_extrinsics,
+    load_extrinsics,
+    to_calibmarker,
+)
+from service.pipeline import CalibrationRun, extract_observations, run_calibration, segmentation_params
+from service.progress import ProgressBar
+from service.report import write_report
+
+EXIT_OK, EXIT_NOTHING_USABLE = 0, 1
+M_TO_MM = 1000.0
+
+
+def _print_summary(run: CalibrationRun, out: Path) -> None:
+    result = run.result
+    booth = run.recordings.booth
+    print(f"calibrated {len(result.cameras)} of {len(booth.serials)} cameras ({run.method}); wrote {out}")
+    for camera in result.uncalibrated:
+        print(f"  not calibrated: {camera.serial} (row {camera.row}, col {camera.col}): {camera.reason}")
+    if run.rejected:
+        print(f"  {len(run.rejected)} observations rejected by feature extraction (see the report for reasons)")
+    total = result.metrics.total
+    if total.position_error_mm is not None:
+        print(f"  Table 1 total: {total.position_error_mm:.2f} mm, {total.angle_error_deg:.3f} deg")
+    if (run.recordings.root / GROUND_TRUTH_FILE).is_file() and result.cameras:
+        truth = load_ground_truth(run.recordings.root)
+        errors = ground_truth_errors(result.transforms, truth.T_reference_from_camera, result.reference_camera)
+        print(f"  against ground truth: worst {errors.max_rotation_deg:.3f} deg / {errors.max_translation_mm:.2f} mm,"
+              f" mean {errors.mean_rotation_deg:.3f} deg / {errors.mean_translation_mm:.2f} mm")
+    stages = ", ".join(f"{name} {seconds:.1f} s" for name, seconds in run.stage_times_s.items())
+    print(f"  time: {stages}")
+
+
+def calibrate_command(recordings: Path, out: Path, method: str, report: Path | None, workers: int,
+                      force: bool) -> int:
+    """Run a calibration, write the document (atomically) and optionally the report."""
+    if out.exists() and not force:
+        raise CameraError(f"{out}: already exists; pass --force to replace it")
+    run = run_calibration(recordings, method, workers, progress=lambda stage: ProgressBar(f"{stage:>10}"))
+    source = {"session": str(recordings), "positions": len(run.recordings.positions),
+              "recordings": run.recordings.recording_count}
+    document = document_from_result(run.result, source)
+    write_text_atomically(out, dump_extrinsics(document))
+    if report is not None:
+        truth = load_ground_truth(recordings) if (recordings / GROUND_TRUTH_FILE).is_file() else None
+        print(f"report: {write_report(run, report, truth)}")
+    _print_summary(run, out)
+    calibrated_others = [c for c in run.result.cameras if c.serial != run.result.reference_camera]
+    return EXIT_OK if calibrated_others else EXIT_NOTHING_USABLE
+
+
+def _cube_clouds(recordings: Path, documents: list[ExtrinsicsDocument], workers: int) -> list[np.ndarray]:
+    recording_set = open_recording_set(recordings)
+    params = FeatureParams(segmentation=segmentation_params(recording_set.booth))
+    outcomes = extract_observations(recording_set, params, workers, ProgressBar("  features"))
+    observations = [o.result for o in outcomes if isinstance(o.result, CubeObservation)]
+    order = list(recording_set.booth.serials)
+    return [merged_cube_cloud(observations, document.transforms(), order) for document in documents]
+
+
+def export_command(extrinsics: Path, fmt: str, out: Path | None, recordings: Path | None, workers: int) -> int:
+    """Export the document as the paper's calibmarker file or as a merged PLY of the cube regions."""
+    document = load_extrinsics(extrinsics)
+    if fmt == "calibmarker":
+        text = to_calibmarker(document)
+        if out is None:
+            sys.stdout.write(text)
+        else:
+            write_text_atomically(out, text)
+            print(f"wrote {out}")
+        return EXIT_OK
+    if out is None or recordings is None:
+        raise CameraError("export --format ply needs --recordings DIR and --out FILE.ply")
+    points, owners = _cube_clouds(recordings, [document], workers)[0]
+    write_ply(out, points, owners)
+    print(f"wrote {out}: {len(points)} points from {len(set(owners.tolist()))} cameras")
+    return EXIT_OK
+
+
+def compare_command(a: Path, b: Path, recordings: Path, workers: int) -> int:
+    """Per-camera change between two calibrations and the paper's Table 3 distances between their clouds."""
+    first, second = load_extrinsics(a), load_extrinsics(b)
+    transforms_a, transforms_b = first.transforms(), second.transforms()
+    print(f"{'camera':>14} {'change mm':>10} {'change deg':>10}")
+    for serial in sorted(set(transforms_a) & set(transforms_b)):
+        distance = translation_distance_m(transforms_a[serial], transforms_b[serial]) * M_TO_MM
+        angle = rotation_angle_deg(transforms_a[serial], transforms_b[serial])
+        print(f"{serial:>14} {distance:10.2f} {angle:10.3f}")
+    for serial in sorted(set(transforms_a) ^ set(transforms_b)):
+        print(f"{serial:>14} only in {'A' if serial in transforms_a else 'B'}")
+    (cloud_a, _), (cloud_b, _) = _cube_clouds(recordings, [first, second], workers)
+    if len(cloud_a) == 0 or len(cloud_b) == 0:
+        raise CameraError(f"{recordings}: no cube points to compare")
+    hausdorff = hausdorff_distance(cloud_a, cloud_b) * M_TO_MM
+    wasserstein = wasserstein_distance(cloud_a, cloud_b, rng=np.random.default_rng(0)) * M_TO_MM
+    print(f"Table 3: Hausdorff {hausdorff:.2f} mm, Wasserstein {wasserstein:.2f} mm "
+          f"({len(cloud_a)} and {len(cloud_b)} cube points)")
+    return EXIT_OK

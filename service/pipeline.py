@@ -1,0 +1,133 @@
+"""One calibration run over a recording set: read, extract the cube per observation, solve, measure.
+
+Reading and feature extraction run together in crash-isolated worker processes (both cores), one
+task per camera per position, so only small cube observations cross process boundaries.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, fields, replace
+from pathlib import Path
+
+import numpy as np
+
+from calibration.features import FeatureParams, observe_cube_with_diagnostics
+from calibration.graph_calibration import GraphParams, calibrate_paper
+from calibration.observation import CubeObservation, RejectedObservation
+from calibration.result import CalibrationResult
+from calibration.segmentation import SegmentationParams
+from cameras.booth_config import BoothConfig
+from cameras.errors import BoothConfigError, CameraError
+from cameras.isolation import map_isolated
+from cameras.playback import read_recording
+from cameras.recording_set import RecordingSet, open_recording_set
+
+METHODS = ("paper",)
+ProgressFactory = Callable[[str], Callable[[int, int], None]]
+
+
+@dataclass(frozen=True, slots=True)
+class ObservationOutcome:
+    """One camera at one position after feature extraction, with stage times in seconds."""
+
+    serial: str
+    position: str
+    result: CubeObservation | RejectedObservation
+    timings_s: Mapping[str, float]
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class CalibrationRun:
+    """Everything one run produced: the solution, every observation, and where the time went (s)."""
+
+    recordings: RecordingSet
+    method: str
+    result: CalibrationResult
+    outcomes: tuple[ObservationOutcome, ...]
+    stage_times_s: dict[str, float]
+
+    @property
+    def observations(self) -> list[CubeObservation]:
+        return [o.result for o in self.outcomes if isinstance(o.result, CubeObservation)]
+
+    @property
+    def rejected(self) -> list[RejectedObservation]:
+        return [o.result for o in self.outcomes if isinstance(o.result, RejectedObservation)]
+
+    def feature_stage_means_s(self) -> dict[str, float]:
+        """Mean seconds per observation of each feature-extraction stage."""
+        names = sorted({name for o in self.outcomes for name in o.timings_s})
+        return {name: float(np.mean([o.timings_s.get(name, 0.0) for o in self.outcomes])) for name in names}
+
+
+def segmentation_params(booth: BoothConfig) -> SegmentationParams:
+    """SegmentationParams with booth.toml's ``[segmentation]`` overrides; unknown keys are named."""
+    known = {f.name: f for f in fields(SegmentationParams)}
+    overrides = {}
+    for key, value in booth.segmentation.items():
+        if key not in known:
+            raise BoothConfigError(f"booth.toml: segmentation.{key}: unknown key (known: {', '.join(sorted(known))})")
+        default = getattr(SegmentationParams(), key)
+        overrides[key] = type(default)(value) if not isinstance(value, list) else value
+    return replace(SegmentationParams(), **overrides)
+
+
+def observe_recording(path: Path, serial: str, position: str, edge_m: float, depth_scale_factor: float,
+                      params: FeatureParams, seed: int) -> ObservationOutcome:
+    """Read one recording and extract the cube from its burst (runs in a worker process)."""
+    started = time.perf_counter()
+    try:
+        recording = read_recording(path)
+    except CameraError as error:
+        return ObservationOutcome(serial, position, RejectedObservation(serial, position, str(error)), {})
+    read_s = time.perf_counter() - started
+    if recording.serial != serial:
+        reason = f"{path}: recorded by camera {recording.serial}, but the file is named for {serial}"
+        return ObservationOutcome(serial, position, RejectedObservation(serial, position, reason), {})
+    diagnostics = observe_cube_with_diagnostics(recording.frames(), position, edge_m, depth_scale_factor, params, seed)
+    return ObservationOutcome(serial, position, diagnostics.result, {"read": read_s, **diagnostics.timings_s})
+
+
+def extract_observations(recordings: RecordingSet, params: FeatureParams, workers: int = 2,
+                         progress: Callable[[int, int], None] | None = None) -> list[ObservationOutcome]:
+    """Feature extraction for every recording of the set, in ``workers`` processes."""
+    booth = recordings.booth
+    tasks = [
+        (path, serial, position, booth.cube_edge_m, booth.depth_scale.get(serial, 1.0), params, index)
+        for index, (position, files) in enumerate(sorted(recordings.positions.items()))
+        for serial, path in sorted(files.items())
+    ]
+    outcomes = []
+    for task, outcome in zip(tasks, map_isolated(observe_recording, tasks, workers, progress), strict=True):
+        if isinstance(outcome, BaseException):
+            path, serial, position = task[:3]
+            reason = f"{path}: feature extraction failed: {outcome}"
+            outcome = ObservationOutcome(serial, position, RejectedObservation(serial, position, reason), {})
+        outcomes.append(outcome)
+    return outcomes
+
+
+def run_calibration(root: Path, method: str = "paper", workers: int = 2,
+                    progress: ProgressFactory | None = None,
+                    feature_params: FeatureParams | None = None,
+                    graph_params: GraphParams | None = None) -> CalibrationRun:
+    """Calibrate the recording set at ``root`` with ``method``; bad observations are data, not errors."""
+    if method not in METHODS:
+        raise CameraError(f"unknown method {method!r} (available: {', '.join(METHODS)})")
+    recordings = open_recording_set(Path(root))
+    booth = recordings.booth
+    params = feature_params or FeatureParams(segmentation=segmentation_params(booth))
+    times: dict[str, float] = {}
+    started = time.perf_counter()
+    outcomes = extract_observations(recordings, params, workers, progress("features") if progress else None)
+    times["read_and_features"] = time.perf_counter() - started
+    started = time.perf_counter()
+    observations = [o.result for o in outcomes if isinstance(o.result, CubeObservation)]
+    rejected = [o.result for o in outcomes if isinstance(o.result, RejectedObservation)]
+    result = calibrate_paper(
+        observations, booth.rows, booth.reference, booth.depth_scale, graph_params or GraphParams(), rejected
+    )
+    times["graph_calibration"] = time.perf_counter() - started
+    return CalibrationRun(recordings, method, result, tuple(outcomes), times)

@@ -1,0 +1,134 @@
+"""The calibration report: Markdown with PNG plots, written by ``booth calibrate --report DIR``."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from pathlib import Path
+
+import numpy as np
+from matplotlib.figure import Figure  # no pyplot: reports render headless with no global state
+
+from calibration.metrics import GroundTruthErrors, GroupMetrics, ground_truth_errors
+from cameras.recording_set import GroundTruth
+from service.pipeline import CalibrationRun
+
+REPORT_FILE = "report.md"
+POSES_PLOT = "camera_poses.png"
+ARROW_LENGTH_M = 0.25  # viewing-direction arrows in the pose plots
+PLOT_DPI = 110
+
+
+def _fmt(value: float | None, digits: int = 2) -> str:
+    return "-" if value is None else f"{value:.{digits}f}"
+
+
+def _booth_axes(transforms: Mapping[str, np.ndarray], rows: tuple[tuple[str, ...], ...]) -> np.ndarray:
+    """Orthonormal (horizontal 1, horizontal 2, up) axes in the reference frame, as rows of a 3x3.
+
+    Up points from the bottom row's cameras to the top row's (row 1 is the top), which holds for
+    any mounting; with one row it falls back to the reference camera's -y.
+    """
+    centres = [np.mean([transforms[s][:3, 3] for s in row if s in transforms], axis=0)
+               for row in rows if any(s in transforms for s in row)]
+    up = centres[0] - centres[-1] if len(centres) > 1 else np.array([0.0, -1.0, 0.0])
+    up /= np.linalg.norm(up)
+    forward = np.array([0.0, 0.0, 1.0]) - up * up[2]
+    forward /= np.linalg.norm(forward)
+    return np.array([forward, np.cross(up, forward), up])
+
+
+def plot_camera_poses(run: CalibrationRun, path: Path, truth: GroundTruth | None = None) -> None:
+    """Top and side views of every calibrated camera (and the ground truth, if known) to ``path``."""
+    transforms = run.result.transforms
+    axes_matrix = _booth_axes(transforms, run.recordings.booth.rows)
+    figure = Figure(figsize=(11, 5))
+    top, side = figure.subplots(1, 2)
+    for view, (a, b), title in ((top, (0, 1), "top view"), (side, (0, 2), "side view")):
+        for serial, pose in transforms.items():
+            row, col = run.recordings.booth.position_of(serial)
+            centre = axes_matrix @ pose[:3, 3]
+            direction = axes_matrix @ pose[:3, 2] * ARROW_LENGTH_M
+            view.plot(centre[a], centre[b], "o", color=f"C{row - 1}")
+            view.arrow(centre[a], centre[b], direction[a], direction[b], color=f"C{row - 1}", width=0.004)
+            view.annotate(f"{row}.{col}", (centre[a], centre[b]), textcoords="offset points", xytext=(4, 4))
+            if truth is not None and serial in truth.T_reference_from_camera:
+                true_centre = axes_matrix @ truth.T_reference_from_camera[serial][:3, 3]
+                view.plot(true_centre[a], true_centre[b], "x", color="black", markersize=8)
+        view.set_title(title + ("  (x = ground truth)" if truth else ""))
+        view.set_xlabel("metres")
+        view.set_aspect("equal", adjustable="datalim")
+        view.grid(alpha=0.3)
+    figure.suptitle(f"camera poses ({run.method}); colour = row, label = row.column")
+    figure.tight_layout()
+    figure.savefig(path, dpi=PLOT_DPI)
+
+
+def _camera_table(run: CalibrationRun, errors: GroundTruthErrors | None) -> list[str]:
+    header = "| camera | row | col | residual mm | residual deg | observations | depth scale |"
+    rule = "| --- | --- | --- | --- | --- | --- | --- |"
+    if errors is not None:
+        header, rule = header + " error vs truth deg | error vs truth mm |", rule + " --- | --- |"
+    lines = [header, rule]
+    for camera in run.result.cameras:
+        line = (f"| {camera.serial} | {camera.row} | {camera.col} | {_fmt(camera.residual_mm)} | "
+                f"{_fmt(camera.residual_deg, 3)} | {camera.observations} | {camera.depth_scale:.4f} |")
+        if errors is not None:
+            error = errors.camera(camera.serial)
+            line += f" {error.rotation_deg:.3f} | {error.translation_mm:.2f} |"
+        lines.append(line)
+    for camera in run.result.uncalibrated:
+        lines.append(f"| {camera.serial} | {camera.row} | {camera.col} | **not calibrated**: {camera.reason} |")
+    return lines
+
+
+def _table1(groups: list[GroupMetrics]) -> list[str]:
+    lines = ["| group | positions | position error mm | angle error deg | edge error mm | plane angle error deg |",
+             "| --- | --- | --- | --- | --- | --- |"]
+    lines += [f"| {g.name} | {g.positions} | {_fmt(g.position_error_mm)} | {_fmt(g.angle_error_deg, 3)} | "
+              f"{_fmt(g.edge_error_mm)} | {_fmt(g.plane_angle_error_deg, 3)} |" for g in groups]
+    return lines
+
+
+def _problems(run: CalibrationRun) -> list[str]:
+    lines = ["## Observations left out", ""]
+    rejected = sorted(run.rejected, key=lambda r: (r.position, r.serial))
+    outliers = sorted(run.result.outliers, key=lambda r: (r.position, r.serial))
+    if not rejected and not outliers:
+        return [*lines, "None: every camera found the cube at every position it recorded.", ""]
+    lines += ["| position | camera | stage | reason |", "| --- | --- | --- | --- |"]
+    lines += [f"| {r.position} | {r.serial} | feature extraction | {r.reason} |" for r in rejected]
+    lines += [f"| {o.position} | {o.serial} | RANSAC outlier | {o.reason} |" for o in outliers]
+    return [*lines, ""]
+
+
+def write_report(run: CalibrationRun, out_dir: Path, truth: GroundTruth | None = None) -> Path:
+    """Write ``report.md`` and its plots into ``out_dir`` (created); returns the Markdown path."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    result = run.result
+    errors = None
+    if truth is not None and result.cameras:
+        errors = ground_truth_errors(result.transforms, truth.T_reference_from_camera, result.reference_camera)
+    plot_camera_poses(run, out_dir / POSES_PLOT, truth)
+    booth_size = len(run.recordings.booth.serials)
+    lines = [
+        f"# Calibration report ({run.method})", "",
+        f"Recordings: `{run.recordings.root}` ({len(run.recordings.positions)} positions, "
+        f"{run.recordings.recording_count} recordings). Reference camera: {result.reference_camera}.", "",
+        f"**{len(result.cameras)} of {booth_size} cameras calibrated.**", "",
+    ]
+    if errors is not None:
+        lines += [f"Against ground truth: worst camera {errors.max_rotation_deg:.3f} deg / "
+                  f"{errors.max_translation_mm:.2f} mm, mean {errors.mean_rotation_deg:.3f} deg / "
+                  f"{errors.mean_translation_mm:.2f} mm.", ""]
+    lines += ["## Cameras", "", *_camera_table(run, errors), ""]
+    groups = [*result.metrics.rows, *result.metrics.row_pairs, result.metrics.total]
+    lines += ["## Paper metrics (Table 1: cube reconstructed with this calibration)", "", *_table1(groups), ""]
+    lines += _problems(run)
+    lines += ["## Camera poses", "", f"![camera poses]({POSES_PLOT})", ""]
+    times = {**run.stage_times_s, **{f"per observation: {k}": v for k, v in run.feature_stage_means_s().items()}}
+    lines += ["## Time", "", "| stage | seconds |", "| --- | --- |"]
+    lines += [f"| {name} | {seconds:.3f} |" for name, seconds in times.items()]
+    path = out_dir / REPORT_FILE
+    path.write_text("\n".join(lines) + "\n", encoding="utf-8")
+    return path
