@@ -1,0 +1,354 @@
+"""The virtual booth: scenarios, layout, exact ground truth and realistic sensor faults."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from calibration.camera_model import deproject, project
+from calibration.observation import FACE_NORMALS_CUBE
+from calibration.transforms import apply_transform, check_transform, invert_transform
+from cameras.errors import CameraError, ScenarioError
+from cameras.recording import Recording
+from cameras.virtual_booth import (
+    Material,
+    VirtualBooth,
+    available_scenarios,
+    build_booth,
+    load_scenario,
+    render_recording,
+    render_surfaces,
+    render_true_depth_image_m,
+    render_true_depth_m,
+)
+from cameras.virtual_booth.layout import face_cosines, smooth_error_field
+from cameras.virtual_booth.render import STEREO_BASELINE_M
+
+SEED = 7
+TRUTH_TOLERANCE_M = 1e-6
+OPENCV_GREEN = (35, 85)  # hue range (OpenCV half-degrees) the segmentation accepts as green
+SATURATION_MIN = 60  # below this the segmentation calls a pixel grey
+FACE_INSET_M = 0.03  # a test point this far inside a face's edges is never on a silhouette
+SHARED_FACE_COS = 0.3  # a face both cameras see clearly
+FLAT_RANGE_M = 0.01  # a 5x5 true-depth range below this is a smooth surface (no flying pixels)
+DEPTH_STEP_M = 0.1  # a 3x3 true-depth range above this is a depth step between two surfaces
+SMALL = np.ones((3, 3), np.uint8)
+
+
+@pytest.fixture(scope="module")
+def quick() -> VirtualBooth:
+    return build_booth(load_scenario("quick"), SEED)
+
+
+@pytest.fixture(scope="module")
+def standard() -> VirtualBooth:
+    return build_booth(load_scenario("standard"), SEED)
+
+
+@pytest.fixture(scope="module")
+def hard() -> VirtualBooth:
+    return build_booth(load_scenario("hard"), SEED)
+
+
+# --------------------------------------------------------------------------------------------
+# Scenarios
+
+
+def test_bundled_scenarios_load() -> None:
+    assert available_scenarios() == ("hard", "quick", "standard")
+    standard = load_scenario("standard")
+    assert (standard.rows, standard.cameras_per_row) == (3, 4)
+    assert (standard.depth.width, standard.depth.height, standard.frames_per_position) == (848, 480, 3)
+    assert len(standard.cube.heights_m) == 6 and standard.cube.captures_per_height == 4
+    quick = load_scenario("quick")
+    assert (quick.name, quick.depth.width, quick.depth.height) == ("quick", 424, 240)
+    assert quick.noise == dataclasses.replace(standard.noise, hole_blob_px=5.0)
+    hard = load_scenario("hard")
+    assert hard.hard.distractor and hard.hard.occluders > 0 and hard.hard.missing_fraction > 0
+    assert hard.noise.depth_scale_bias_max == pytest.approx(0.01)
+
+
+def test_unknown_scenario_lists_available() -> None:
+    with pytest.raises(ScenarioError, match=r"unknown scenario 'nope'.*hard, quick, standard"):
+        load_scenario("nope")
+
+
+def _write(tmp_path: Path, name: str, text: str) -> Path:
+    path = tmp_path / name
+    path.write_text(text, encoding="utf-8")
+    return path
+
+
+def test_invalid_field_is_named(tmp_path: Path) -> None:
+    path = _write(tmp_path, "bad.toml", 'base = "quick"\n[depth]\nwidth = 0\n')
+    with pytest.raises(ScenarioError, match=r"scenario bad\.toml: field 'depth\.width': must be > 0"):
+        load_scenario(path)
+
+
+def test_unknown_field_is_named(tmp_path: Path) -> None:
+    path = _write(tmp_path, "typo.toml", 'base = "standard"\n[noise]\nhole_fractoin = 0.1\n')
+    with pytest.raises(ScenarioError, match=r"field 'noise\.hole_fractoin': unknown field"):
+        load_scenario(path)
+
+
+def test_cross_field_error_is_named(tmp_path: Path) -> None:
+    path = _write(tmp_path, "rows.json", json.dumps({"base": "standard", "row_heights_m": [1.8, 1.0]}))
+    with pytest.raises(ScenarioError, match=r"field 'row_heights_m': must give one height per row"):
+        load_scenario(path)
+
+
+def test_override_file_inherits_its_base(tmp_path: Path) -> None:
+    path = _write(tmp_path, "mine.json", json.dumps({"base": "standard", "cube": {"heights_m": [0.8, 1.5]}}))
+    scenario = load_scenario(path)
+    assert scenario.name == "mine" and scenario.cube.heights_m == (0.8, 1.5)
+    assert scenario.depth == load_scenario("standard").depth
+
+
+# --------------------------------------------------------------------------------------------
+# Layout and ground truth
+
+
+def test_booth_is_deterministic_for_a_seed(quick: VirtualBooth) -> None:
+    again = build_booth(quick.scenario, SEED)
+    assert json.dumps(again.ground_truth()) == json.dumps(quick.ground_truth())
+    other = build_booth(quick.scenario, SEED + 1)
+    assert not np.allclose(other.cameras[0].world_from_depth, quick.cameras[0].world_from_depth)
+
+
+def test_serials_rows_and_names(quick: VirtualBooth) -> None:
+    assert quick.rows[0] == ("213622070101", "213622070102", "213622070103", "213622070104")
+    assert quick.rows[2][3] == "213622070304" and quick.reference_serial == "213622070101"
+    camera = quick.camera("213622070203")
+    assert (camera.row, camera.col, camera.device.name) == (2, 3, "Intel RealSense D415")
+    assert [p.name for p in quick.positions][:3] == ["h01-c1", "h01-c2", "h02-c1"]
+    with pytest.raises(CameraError, match="no camera"):
+        quick.camera("000")
+    with pytest.raises(CameraError, match="no position"):
+        quick.position("h99-c9")
+
+
+def test_cameras_are_portrait_d415s_aimed_at_the_axis(standard: VirtualBooth) -> None:
+    for camera in standard.cameras:
+        pose = check_transform(camera.world_from_depth)
+        # portrait: image columns run down the world, image rows stay level
+        assert pose[2, 0] < -0.5 and abs(pose[2, 1]) < np.sin(np.radians(standard.scenario.perturbation.angle_deg))
+        forward, centre = pose[:3, 2], pose[:3, 3]
+        to_axis = -centre[:2] / np.linalg.norm(centre[:2])
+        assert forward[:2] @ to_axis / np.linalg.norm(forward[:2]) > np.cos(np.radians(10))
+        assert 60 < camera.depth_intrinsics.horizontal_fov_deg < 70
+        depth_from_color = invert_transform(check_transform(camera.color_from_depth))
+        assert depth_from_color[:3, 3] == pytest.approx([0.015, 0, 0])
+
+
+def test_ground_truth_is_json_and_consistent(quick: VirtualBooth) -> None:
+    truth = json.loads(json.dumps(quick.ground_truth()))
+    reference = truth["reference_camera"]
+    assert reference == quick.reference_serial and truth["cube_edge_m"] == 0.25
+    assert np.allclose(truth["T_reference_from_camera"][reference], np.eye(4))
+    for camera in quick.cameras:
+        world_from_reference = np.array(truth["T_world_from_camera"][reference])
+        expected = world_from_reference @ np.array(truth["T_reference_from_camera"][camera.serial])
+        assert np.allclose(expected, truth["T_world_from_camera"][camera.serial], atol=1e-12)
+        assert truth["depth_scale_true"][camera.serial] * camera.depth_scale_bias == pytest.approx(1.0)
+    assert set(truth["T_world_from_cube"]) == {p.name for p in quick.positions}
+
+
+def _shared_face_point(booth: VirtualBooth, serials: tuple[str, str], position_name: str) -> np.ndarray:
+    """A world point (3,) inside a face both cameras see clearly, away from its edges."""
+    world_from_cube = booth.position(position_name).world_from_cube
+    half = booth.scenario.cube.edge_m / 2
+    cosines = [
+        face_cosines(invert_transform(booth.camera(s).world_from_depth) @ world_from_cube, 2 * half) for s in serials
+    ]
+    face = int(np.argmax(np.minimum(*cosines)))
+    assert min(cosines[0][face], cosines[1][face]) > SHARED_FACE_COS
+    normal = FACE_NORMALS_CUBE[face]
+    inside = (half - FACE_INSET_M) * np.where(normal == 0, [1.0, -1.0, 1.0], 0.0)
+    return apply_transform(world_from_cube, (normal * half + inside)[None])[0]
+
+
+def test_true_depth_matches_ground_truth(quick: VirtualBooth) -> None:
+    truth = quick.ground_truth()
+    serials = ("213622070101", "213622070201")  # same pillar, rows 1 and 2: they share side faces
+    position = next(p for p, seen in truth["three_face_views"].items() if set(serials) <= set(seen))
+    point_world = _shared_face_point(quick, serials, position)
+    in_reference = []
+    for serial in serials:
+        camera = quick.camera(serial)
+        point_camera = apply_transform(
+            invert_transform(np.array(truth["T_world_from_camera"][serial])), point_world[None]
+        )
+        pixel = project(camera.depth_intrinsics, point_camera)
+        assert render_true_depth_m(quick, serial, position, pixel)[0] == pytest.approx(
+            point_camera[0, 2], abs=TRUTH_TOLERANCE_M
+        )
+        in_reference.append(apply_transform(np.array(truth["T_reference_from_camera"][serial]), point_camera)[0])
+    assert np.linalg.norm(in_reference[0] - in_reference[1]) < TRUTH_TOLERANCE_M
+
+
+def test_rendered_depth_agrees_with_exact_truth(quick: VirtualBooth) -> None:
+    serial, position = "213622070304", "h03-c1"
+    image_m = render_true_depth_image_m(quick, serial, position)
+    rng = np.random.default_rng(SEED)
+    pixels = np.column_stack([rng.integers(0, 424, 2000), rng.integers(0, 240, 2000)])
+    exact_m = render_true_depth_m(quick, serial, position, pixels)
+    difference = np.abs(image_m[pixels[:, 1], pixels[:, 0]] - exact_m)
+    assert np.median(difference) < 1e-6 and np.mean(difference < 1e-5) > 0.99  # float32 rays; edges may flip
+
+
+def test_every_camera_sees_three_faces_and_rows_share_positions(standard: VirtualBooth) -> None:
+    views = standard.ground_truth()["three_face_views"]
+    for camera in standard.cameras:
+        assert sum(camera.serial in seen for seen in views.values()) >= 12, camera.serial
+    for upper, lower in zip(standard.rows, standard.rows[1:], strict=False):
+        shared = [p for p, seen in views.items() if set(seen) & set(upper) and set(seen) & set(lower)]
+        assert len(shared) >= 4
+
+
+def test_a_three_face_view_renders_three_faces(quick: VirtualBooth) -> None:
+    serial, position = "213622070302", "h01-c1"
+    assert quick.sees_three_faces(serial, position)
+    labels = render_surfaces(quick, serial, position)
+    assert (labels == Material.CUBE).sum() > 1000
+    rows, cols = np.nonzero(labels == Material.CUBE)
+    assert rows.min() > 0 and cols.min() > 0 and rows.max() < labels.shape[0] - 1 and cols.max() < labels.shape[1] - 1
+
+
+# --------------------------------------------------------------------------------------------
+# Rendering
+
+
+def _hsv(recording: Recording) -> np.ndarray:
+    assert recording.color is not None
+    return cv2.cvtColor(recording.color.images[0], cv2.COLOR_RGB2HSV)
+
+
+def _interior(mask: np.ndarray) -> np.ndarray:
+    # two pixels in from the region's edge: no mixed pixels from colour noise or antialiasing
+    return cv2.erode(mask.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
+
+
+def test_cube_is_green_and_tripod_is_not(quick: VirtualBooth) -> None:
+    serial, position = "213622070102", "h03-c2"
+    hsv = _hsv(render_recording(quick, serial, position, np.random.default_rng(SEED)))
+    labels = render_surfaces(quick, serial, position, stream="color")
+    green = (hsv[..., 0] >= OPENCV_GREEN[0]) & (hsv[..., 0] <= OPENCV_GREEN[1]) & (hsv[..., 1] >= SATURATION_MIN)
+    cube, tripod = _interior(labels == Material.CUBE), _interior(labels == Material.TRIPOD)
+    assert cube.sum() > 500 and tripod.sum() > 50
+    assert green[cube].mean() > 0.85  # the rest are the marker's black lines
+    assert green[cube].mean() < 0.99
+    assert not green[tripod].any()
+    assert not green[_interior(labels == Material.WALL)].any()
+
+
+def test_colour_and_depth_are_aligned_by_the_recorded_calibration(quick: VirtualBooth) -> None:
+    serial, position = "213622070103", "h02-c1"
+    camera = quick.camera(serial)
+    depth_labels = render_surfaces(quick, serial, position)
+    color_labels = render_surfaces(quick, serial, position, stream="color")
+    rows, cols = np.nonzero(_interior(depth_labels == Material.CUBE))
+    pixels = np.column_stack([cols, rows]).astype(np.float64)
+    points_depth = deproject(camera.depth_intrinsics, pixels, render_true_depth_m(quick, serial, position, pixels))
+    color_pixels = np.rint(project(camera.color_intrinsics, apply_transform(camera.color_from_depth, points_depth)))
+    assert np.mean(color_labels[color_pixels[:, 1].astype(int), color_pixels[:, 0].astype(int)] == Material.CUBE) > 0.99
+
+
+def test_recording_streams_and_metadata(quick: VirtualBooth) -> None:
+    scenario = dataclasses.replace(quick.scenario, frames_per_position=3)
+    booth = dataclasses.replace(quick, scenario=scenario)
+    recording = render_recording(booth, "213622070204", "h02-c2", np.random.default_rng(SEED))
+    assert recording.serial == "213622070204" and recording.depth_scale == 0.001
+    assert recording.color is not None and recording.color_intrinsics is not None
+    depth, color = recording.depth, recording.color
+    assert len(depth.images) == len(color.images) == 3
+    assert depth.images[0].dtype == np.uint16 and depth.images[0].shape == (240, 424)
+    assert color.images[0].dtype == np.uint8 and color.images[0].shape == (240, 424, 3)
+    assert np.allclose(np.diff(depth.timestamps_ms), 1000 / scenario.depth.fps)
+    assert np.all(np.diff(depth.frame_numbers) == 1) and depth.timestamp_domain == "hardware_clock"
+    assert abs(depth.timestamps_ms[0] - color.timestamps_ms[0]) < 5
+    assert not np.array_equal(depth.images[0], depth.images[1])  # noise is drawn per frame
+    assert len(recording.frames()) == 3
+
+
+def test_rendering_is_deterministic(quick: VirtualBooth) -> None:
+    first = render_recording(quick, "213622070303", "h04-c1", np.random.default_rng(SEED))
+    second = render_recording(quick, "213622070303", "h04-c1", np.random.default_rng(SEED))
+    assert first.color is not None and second.color is not None
+    assert np.array_equal(first.depth.images[0], second.depth.images[0])
+    assert np.array_equal(first.color.images[0], second.color.images[0])
+    assert first.depth.timestamps_ms == second.depth.timestamps_ms
+
+
+def test_depth_faults_are_realistic(standard: VirtualBooth) -> None:
+    serial, position = "213622070201", "h02-c3"
+    camera = standard.camera(serial)
+    depth_m = render_recording(standard, serial, position, np.random.default_rng(SEED)).frames()[0].depth_m
+    true_m = render_true_depth_image_m(standard, serial, position)
+    height, width = true_m.shape
+    band = np.arange(width)[None, :] < camera.depth_intrinsics.fx * STEREO_BASELINE_M / true_m
+    assert band[:, :10].all() and np.all(depth_m[band] == 0)
+    assert 0.03 <= np.mean(depth_m[~band] == 0) <= 0.05
+    # noise: measured against the truth with the camera's own scale bias and smooth error applied
+    u, v = np.arange(width) / (width - 1), np.arange(height) / (height - 1)
+    expected_m = true_m * camera.depth_scale_bias * (1 + smooth_error_field(camera.smooth_error_coeffs, u, v[:, None]))
+    kernel = np.ones((5, 5), np.uint8)
+    flat = cv2.dilate(true_m.astype(np.float32), kernel) - cv2.erode(true_m.astype(np.float32), kernel) < FLAT_RANGE_M
+    near_1m = flat & (depth_m > 0) & (true_m > 0.8) & (true_m < 1.3)
+    assert near_1m.sum() > 5000
+    sigma_at_1m = np.std((depth_m - expected_m)[near_1m] / true_m[near_1m] ** 2)
+    assert sigma_at_1m == pytest.approx(0.0015, rel=0.15)
+    # flying pixels: many pixels at a depth step read a depth between its two sides
+    lows, highs = cv2.erode(true_m.astype(np.float32), SMALL), cv2.dilate(true_m.astype(np.float32), SMALL)
+    step = (highs - lows > DEPTH_STEP_M) & (depth_m > 0)
+    between = step & (depth_m > lows + FLAT_RANGE_M) & (depth_m < highs - FLAT_RANGE_M)
+    assert 0.2 < between.sum() / step.sum() < 0.8
+
+
+def test_depth_scale_bias_and_smooth_error(quick: VirtualBooth) -> None:
+    for camera in quick.cameras:
+        assert abs(camera.depth_scale_bias - 1) <= quick.scenario.noise.depth_scale_bias_max
+        grid = np.stack(np.meshgrid(np.arange(0, 424, 4), np.arange(0, 240, 4)), axis=-1).reshape(-1, 2)
+        field = camera.smooth_error(grid)
+        assert abs(field.mean()) < 1e-4 and np.sqrt(np.mean(field**2)) == pytest.approx(0.001, rel=0.05)
+    assert len({c.depth_scale_bias for c in quick.cameras}) == len(quick.cameras)
+
+
+# --------------------------------------------------------------------------------------------
+# Hard mode
+
+
+def test_hard_mode_adds_clutter_and_gaps(hard: VirtualBooth) -> None:
+    assert any(p.missing_serials for p in hard.positions)
+    assert all(not hard.sees_three_faces(s, p.name) for p in hard.positions for s in p.missing_serials)
+    assert max(abs(c.depth_scale_bias - 1) for c in hard.cameras) > 0.003
+    materials = {p.material for p in hard.static_scene}
+    assert {Material.DISTRACTOR, Material.OCCLUDER} <= materials
+
+
+def test_hard_distractor_is_seen_apart_from_the_cube(hard: VirtualBooth) -> None:
+    seen = 0
+    for camera in hard.cameras:
+        labels = render_surfaces(hard, camera.serial, "h05-c1")
+        near_cube = cv2.dilate((labels == Material.CUBE).astype(np.uint8), np.ones((7, 7), np.uint8)).astype(bool)
+        distractor = labels == Material.DISTRACTOR
+        seen += distractor.sum() > 200
+        assert not (near_cube & distractor).any(), camera.serial
+    assert seen >= 4
+
+
+@pytest.mark.bench
+def test_standard_render_time(standard: VirtualBooth) -> None:
+    rng = np.random.default_rng(SEED)
+    render_recording(standard, "213622070101", "h01-c1", rng)  # warm caches
+    start = time.perf_counter()
+    for camera in standard.cameras:
+        render_recording(standard, camera.serial, "h02-c1", rng)
+    per_recording_s = (time.perf_counter() - start) / len(standard.cameras)
+    print(f"render_recording at 848x480, 3 frames: {per_recording_s * 1000:.0f} ms")
+    assert per_recording_s < 0.25
