@@ -14,6 +14,7 @@ them. Bad data never raises: what cannot be calibrated is reported with a reason
 from __future__ import annotations
 
 import itertools
+from collections import Counter
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 
@@ -52,6 +53,8 @@ METHOD = "paper"
 LOCAL_OPTIMISATION_ROUNDS = 5  # refit-and-rescore rounds after RANSAC; inlier sets settle in 1-2
 # Dijkstra treats zero weights as missing edges; noise-free edges can score exactly zero.
 EDGE_WEIGHT_FLOOR = 1e-12
+
+MAX_REASONS_SHOWN = 3  # distinct rejection reasons quoted for a camera that was not calibrated
 
 
 @dataclass(frozen=True, slots=True)
@@ -581,6 +584,17 @@ def _solve(
     return transforms, reasons, links, [solution.reference for solution in solutions]
 
 
+def _explain(reason: str, serial: str, rejected: Sequence[RejectedObservation]) -> str:
+    """Say why a camera had no valid observation: its rejections, most common reason first."""
+    if "no valid observation" not in reason:
+        return reason
+    own = Counter(r.reason for r in rejected if r.serial == serial)
+    if not own:
+        return f"{reason}: it recorded no position"
+    summary = "; ".join(f"{text} ({count}x)" for text, count in own.most_common(MAX_REASONS_SHOWN))
+    return f"{reason}: all {sum(own.values())} of its observations were rejected: {summary}"
+
+
 def calibrate_paper(
     observations: Sequence[CubeObservation],
     rows: Sequence[Sequence[str]],
@@ -614,7 +628,12 @@ def calibrate_paper(
         reference_camera=booth_reference,
         cameras=tuple(_cameras(layout, transforms, inlier_views, depth_scale or {})),
         uncalibrated=tuple(
-            UncalibratedCamera(serial, i + 1, j + 1, reasons.get(serial, "not reached by the calibration graph"))
+            UncalibratedCamera(
+                serial,
+                i + 1,
+                j + 1,
+                _explain(reasons.get(serial, "not reached by the calibration graph"), serial, rejected),
+            )
             for i, row in enumerate(layout)
             for j, serial in enumerate(row)
             if serial not in transforms

@@ -24,7 +24,7 @@ from cameras.isolation import map_isolated
 from cameras.recording import DeviceInfo, Recording, StreamFrames
 
 RECORDING_SUFFIXES = (".bag", ".db3")
-POLL_TIMEOUT_MS = 50  # short waits: non-real-time playback delivers frames as fast as we take them
+POLL_TIMEOUT_MS = 10  # short waits: non-real-time playback delivers frames as fast as we take them
 RESTART_GRACE_S = 1.0  # after seek(0) the playback may still report "stopped" until it restarts
 STREAM_TIMEOUT_S = 30.0  # a stream that has not ended by then is reported, not waited on forever
 PLAYBACK_ATTEMPTS = 4  # a stream that comes up short of the container's count is replayed

@@ -15,7 +15,6 @@ from cameras.errors import CameraError
 from cameras.recording_set import GROUND_TRUTH_FILE, load_ground_truth, open_recording_set
 from service.exports import merged_cube_cloud, write_ply, write_text_atomically
 from service.extrinsics_document import (
-    ExtrinsicsDocument,
     document_from_result,
     dump_extrinsics,
     load_extrinsics,
@@ -27,6 +26,7 @@ from service.report import write_report
 
 EXIT_OK, EXIT_NOTHING_USABLE = 0, 1
 M_TO_MM = 1000.0
+COMPARE_POINTS = 2000  # exact optimal transport on this many corresponding points takes about a second
 
 
 def _print_summary(run: CalibrationRun, out: Path) -> None:
@@ -67,13 +67,14 @@ def calibrate_command(recordings: Path, out: Path, method: str, report: Path | N
     return EXIT_OK if calibrated_others else EXIT_NOTHING_USABLE
 
 
-def _cube_clouds(recordings: Path, documents: list[ExtrinsicsDocument], workers: int) -> list[np.ndarray]:
+def _cube_clouds(recordings: Path, transforms: list[dict[str, np.ndarray]],
+                 workers: int) -> list[tuple[np.ndarray, np.ndarray]]:
     recording_set = open_recording_set(recordings)
     params = FeatureParams(segmentation=segmentation_params(recording_set.booth))
     outcomes = extract_observations(recording_set, params, workers, ProgressBar("  features"))
     observations = [o.result for o in outcomes if isinstance(o.result, CubeObservation)]
     order = list(recording_set.booth.serials)
-    return [merged_cube_cloud(observations, document.transforms(), order) for document in documents]
+    return [merged_cube_cloud(observations, camera_poses, order) for camera_poses in transforms]
 
 
 def export_command(extrinsics: Path, fmt: str, out: Path | None, recordings: Path | None, workers: int) -> int:
@@ -89,7 +90,7 @@ def export_command(extrinsics: Path, fmt: str, out: Path | None, recordings: Pat
         return EXIT_OK
     if out is None or recordings is None:
         raise CameraError("export --format ply needs --recordings DIR and --out FILE.ply")
-    points, owners = _cube_clouds(recordings, [document], workers)[0]
+    points, owners = _cube_clouds(recordings, [document.transforms()], workers)[0]
     write_ply(out, points, owners)
     print(f"wrote {out}: {len(points)} points from {len(set(owners.tolist()))} cameras")
     return EXIT_OK
@@ -106,11 +107,17 @@ def compare_command(a: Path, b: Path, recordings: Path, workers: int) -> int:
         print(f"{serial:>14} {distance:10.2f} {angle:10.3f}")
     for serial in sorted(set(transforms_a) ^ set(transforms_b)):
         print(f"{serial:>14} only in {'A' if serial in transforms_a else 'B'}")
-    (cloud_a, _), (cloud_b, _) = _cube_clouds(recordings, [first, second], workers)
-    if len(cloud_a) == 0 or len(cloud_b) == 0:
-        raise CameraError(f"{recordings}: no cube points to compare")
+    common = set(transforms_a) & set(transforms_b)
+    (cloud_a, _), (cloud_b, _) = _cube_clouds(
+        recordings, [{s: m for s, m in poses.items() if s in common} for poses in (transforms_a, transforms_b)], workers
+    )
+    if len(cloud_a) == 0 or len(cloud_a) != len(cloud_b):
+        raise CameraError(f"{recordings}: the two calibrations do not reconstruct the same cameras' cube points")
     hausdorff = hausdorff_distance(cloud_a, cloud_b) * M_TO_MM
-    wasserstein = wasserstein_distance(cloud_a, cloud_b, rng=np.random.default_rng(0)) * M_TO_MM
+    # both clouds are the same observations under two calibrations: subsampling them with the same
+    # indices keeps that correspondence, where independent subsamples would measure sampling noise
+    sample = np.random.default_rng(0).choice(len(cloud_a), min(COMPARE_POINTS, len(cloud_a)), replace=False)
+    wasserstein = wasserstein_distance(cloud_a[sample], cloud_b[sample], max_points=len(sample)) * M_TO_MM
     print(f"Table 3: Hausdorff {hausdorff:.2f} mm, Wasserstein {wasserstein:.2f} mm "
           f"({len(cloud_a)} and {len(cloud_b)} cube points)")
     return EXIT_OK

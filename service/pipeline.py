@@ -86,7 +86,9 @@ def observe_recording(path: Path, serial: str, position: str, edge_m: float, dep
     if recording.serial != serial:
         reason = f"{path}: recorded by camera {recording.serial}, but the file is named for {serial}"
         return ObservationOutcome(serial, position, RejectedObservation(serial, position, reason), {})
-    diagnostics = observe_cube_with_diagnostics(recording.frames(), position, edge_m, depth_scale_factor, params, seed)
+    diagnostics = observe_cube_with_diagnostics(
+        recording.frames(), position, edge_m, depth_scale_factor, params, seed, clock=time.perf_counter
+    )
     return ObservationOutcome(serial, position, diagnostics.result, {"read": read_s, **diagnostics.timings_s})
 
 

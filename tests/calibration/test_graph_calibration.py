@@ -151,7 +151,7 @@ def test_reference_without_observations_leaves_everything_uncalibrated() -> None
     result = calibrate_paper(booth.without(lambda o: o.serial == booth.reference).observations, booth.rows)
     assert not result.cameras
     reasons = {u.serial: u.reason for u in result.uncalibrated}
-    assert reasons[booth.reference] == "no valid observation"
+    assert reasons[booth.reference] == "no valid observation: it recorded no position"
     assert all(booth.reference in reason for serial, reason in reasons.items() if serial != booth.reference)
 
 
