@@ -84,13 +84,20 @@ def _add_inspect(commands: argparse._SubParsersAction) -> None:
 def _calibrate(args: argparse.Namespace) -> int:
     from service.commands import calibrate_command  # noqa: PLC0415
 
-    return calibrate_command(Path(args.recordings), Path(args.out), args.method,
-                             Path(args.report) if args.report else None, args.workers, args.force)
+    return calibrate_command(
+        Path(args.recordings),
+        Path(args.out),
+        args.method,
+        Path(args.report) if args.report else None,
+        args.workers,
+        args.force,
+    )
 
 
 def _add_calibrate(commands: argparse._SubParsersAction) -> None:
     parser = commands.add_parser(
-        "calibrate", help="calibrate a recording set and write the extrinsics document",
+        "calibrate",
+        help="calibrate a recording set and write the extrinsics document",
         description="Find the cube in every recording, calibrate every camera and write the extrinsics "
         "(exit status 1 only when no camera besides the reference could be calibrated).",
     )
@@ -106,13 +113,19 @@ def _add_calibrate(commands: argparse._SubParsersAction) -> None:
 def _export(args: argparse.Namespace) -> int:
     from service.commands import export_command  # noqa: PLC0415
 
-    return export_command(Path(args.extrinsics), args.format, Path(args.out) if args.out else None,
-                          Path(args.recordings) if args.recordings else None, args.workers)
+    return export_command(
+        Path(args.extrinsics),
+        args.format,
+        Path(args.out) if args.out else None,
+        Path(args.recordings) if args.recordings else None,
+        args.workers,
+    )
 
 
 def _add_export(commands: argparse._SubParsersAction) -> None:
     parser = commands.add_parser(
-        "export", help="export an extrinsics document (calibmarker .cfg, merged PLY)",
+        "export",
+        help="export an extrinsics document (calibmarker .cfg, merged PLY)",
         description="calibmarker: the paper's calibrationFile.cfg (idCam:k= serial, matCam:k= 16 row-major "
         "values, k from 0). ply: the cube regions of a recording set merged with these extrinsics.",
     )
@@ -132,7 +145,8 @@ def _compare(args: argparse.Namespace) -> int:
 
 def _add_compare(commands: argparse._SubParsersAction) -> None:
     parser = commands.add_parser(
-        "compare", help="compare two calibrations on one recording set (paper Table 3)",
+        "compare",
+        help="compare two calibrations on one recording set (paper Table 3)",
         description="Per-camera change between two extrinsics documents, and the Hausdorff and Wasserstein "
         "distances between the cube clouds they reconstruct from RECORDINGS.",
     )
@@ -141,6 +155,27 @@ def _add_compare(commands: argparse._SubParsersAction) -> None:
     parser.add_argument("recordings", help="recording set to reconstruct")
     parser.add_argument("--workers", type=int, default=2, help="worker processes (default: 2)")
     parser.set_defaults(handler=_compare)
+
+
+def _tune(args: argparse.Namespace) -> int:
+    from service.tune import format_table, load_grid, tune  # noqa: PLC0415
+
+    rows = tune(Path(args.recordings), load_grid(Path(args.grid)), args.workers)
+    print(format_table(rows))
+    return EXIT_OK
+
+
+def _add_tune(commands: argparse._SubParsersAction) -> None:
+    parser = commands.add_parser(
+        "tune",
+        help="search calibration hyperparameters on a recording set (paper Table 2)",
+        description="Score every combination of the grid file's parameter values by the mean of the Table 1 "
+        "errors (mm + deg); settings that leave a camera uncalibrated rank last. Best first.",
+    )
+    parser.add_argument("recordings", help="a recording-set folder")
+    parser.add_argument("--grid", required=True, help="TOML: [faces] max_normal_deviation_deg = [15, 20], ...")
+    parser.add_argument("--workers", type=int, default=2, help="worker processes (default: 2)")
+    parser.set_defaults(handler=_tune)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -152,6 +187,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_calibrate(commands)
     _add_export(commands)
     _add_compare(commands)
+    _add_tune(commands)
     return parser
 
 

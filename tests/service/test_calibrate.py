@@ -149,3 +149,42 @@ def test_missing_or_malformed_recording_set_is_a_one_line_error(tmp_path: Path, 
     (tmp_path / "set" / "booth.toml").write_text("[[rows]]\ncameras = []\n")
     assert main(["calibrate", str(tmp_path / "set"), "--out", str(tmp_path / "x.json")]) == 1
     assert "rows" in capsys.readouterr().err
+
+
+def test_tune_ranks_every_grid_point_by_table1_error(
+    quick_set: Path, tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
+    grid = tmp_path / "grid.toml"
+    grid.write_text(
+        "[faces]\nmax_normal_deviation_deg = [20.0]\n[graph]\nmin_inliers = [3, 99]\n"
+        "distance_threshold_mm = [10.0, 20.0]\n"
+    )
+
+    assert main(["tune", str(quick_set), "--grid", str(grid)]) == 0
+
+    lines = capsys.readouterr().out.strip().splitlines()
+    assert "MAE mm" in lines[0] and "truth max deg" in lines[0]
+    rows = [line.split() for line in lines[1:]]
+    assert len(rows) == 4
+    losses = [float(row[-3]) for row in rows]
+    assert losses == sorted(losses)
+    # demanding 99 shared positions per camera pair calibrates nothing beyond the reference: ranked last
+    assert [row[2] for row in rows[2:]] == ["99", "99"] and [row[4] for row in rows[:2]] == ["12", "12"]
+
+
+@pytest.mark.parametrize(
+    ("text", "named"),
+    [
+        ("[facez]\nx = [1]\n", "[facez]: unknown section"),
+        ("[faces]\nnope = [1]\n", "faces.nope: unknown parameter"),
+        ("[graph]\nalpha = []\n", "graph.alpha: needs at least one value"),
+        ("", "names no parameter"),
+    ],
+)
+def test_bad_grid_file_is_named(
+    quick_set: Path, tmp_path: Path, capsys: pytest.CaptureFixture, text: str, named: str
+) -> None:
+    grid = tmp_path / "grid.toml"
+    grid.write_text(text)
+    assert main(["tune", str(quick_set), "--grid", str(grid)]) == 1
+    assert named in capsys.readouterr().err
