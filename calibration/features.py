@@ -1,0 +1,148 @@
+"""One observation end to end (paper, sections 3.3-3.4): a burst of RGB-D frames -> a cube pose.
+
+median depth over the burst -> segmentation -> point cloud with normals -> faces -> cube model.
+Bad data is an outcome, not an error: every way the cube can be missing or unusable ends in a
+:class:`RejectedObservation` whose reason an operator can act on.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from calibration.cube_fit import CubeFitParams, fit_cube_report
+from calibration.errors import CalibrationError
+from calibration.faces import FaceExtraction, FaceExtractionParams, extract_faces
+from calibration.observation import CUBE_EDGE_M, CubeObservation, RejectedObservation
+from calibration.point_cloud import CubeCloud, PointCloudParams, cube_point_cloud, median_depth
+from calibration.rgbd import RGBDFrame
+from calibration.segmentation import CubeMask, SegmentationParams, segment_cube
+
+UNKNOWN_SERIAL = ""  # the serial of an observation made from no frames at all
+
+
+@dataclass(frozen=True, slots=True)
+class FeatureParams:
+    """Every threshold of per-observation feature extraction, stage by stage."""
+
+    segmentation: SegmentationParams = field(default_factory=SegmentationParams)
+    cloud: PointCloudParams = field(default_factory=PointCloudParams)
+    faces: FaceExtractionParams = field(default_factory=FaceExtractionParams)
+    cube: CubeFitParams = field(default_factory=CubeFitParams)
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class ObservationDiagnostics:
+    """An observation with what each stage saw, for previews and tuning.
+
+    ``mask`` the segmentation (depth pixels), ``cloud`` the cube points with normals, ``faces`` the
+    extracted planes, each None if the pipeline stopped earlier; ``outliers_removed`` face points
+    the cube model rejected; ``timings_s`` seconds per stage ("median", "segment", "cloud",
+    "faces", "cube"), empty unless a clock was given.
+    """
+
+    result: CubeObservation | RejectedObservation
+    mask: CubeMask | None = None
+    cloud: CubeCloud | None = None
+    faces: FaceExtraction | None = None
+    outliers_removed: int = 0
+    timings_s: dict[str, float] = field(default_factory=dict)
+
+
+class _Stopwatch:
+    """Stage timings from an injected clock; without one it records nothing (the core reads no clocks)."""
+
+    def __init__(self, clock: Callable[[], float] | None) -> None:
+        self._clock = clock
+        self._last = clock() if clock else 0.0
+        self.timings_s: dict[str, float] = {}
+
+    def lap(self, stage: str) -> None:
+        if self._clock is not None:
+            now = self._clock()
+            self.timings_s[stage] = now - self._last
+            self._last = now
+
+
+def _check_burst(frames: Sequence[RGBDFrame]) -> str | None:
+    """Why a burst cannot be used, or None."""
+    if not frames:
+        return "no frames"
+    serials = sorted({frame.serial for frame in frames})
+    if len(serials) > 1:
+        return f"frames from different cameras ({', '.join(serials)})"
+    return None
+
+
+def _color_frame(frames: Sequence[RGBDFrame]) -> RGBDFrame:
+    """The frame whose colour makes the mask: any one will do, the middle is nearest the median in time."""
+    with_color = [frame for frame in frames if frame.color_rgb is not None] or list(frames)
+    return with_color[len(with_color) // 2]
+
+
+def observe_cube_with_diagnostics(
+    frames: Sequence[RGBDFrame],
+    position: str,
+    edge_m: float = CUBE_EDGE_M,
+    depth_scale_factor: float = 1.0,
+    params: FeatureParams | None = None,
+    seed: int = 0,
+    clock: Callable[[], float] | None = None,
+) -> ObservationDiagnostics:
+    """:func:`observe_cube` keeping every stage's output; ``clock`` (e.g. ``time.perf_counter``,
+    seconds) turns on stage timings."""
+    params = params or FeatureParams()
+    serial = frames[0].serial if frames else UNKNOWN_SERIAL
+    watch = _Stopwatch(clock)
+
+    def reject(reason: str, mask: CubeMask | None = None, cloud: CubeCloud | None = None) -> ObservationDiagnostics:
+        return ObservationDiagnostics(
+            RejectedObservation(serial, position, reason), mask, cloud, timings_s=watch.timings_s
+        )
+
+    problem = _check_burst(frames)
+    if problem is not None:
+        return reject(problem)
+    try:
+        depth_raw = median_depth(frames, params.cloud.median_min_valid_fraction)
+        frame = dataclasses.replace(_color_frame(frames), depth_raw=depth_raw)
+        watch.lap("median")
+        mask = segment_cube(frame, params.segmentation)
+        watch.lap("segment")
+        if not mask.found:
+            return reject(str(mask.reason), mask=mask)
+        cloud = cube_point_cloud(frame, mask.mask, depth_scale_factor, params.cloud)
+        watch.lap("cloud")
+        if len(cloud) < params.cube.min_points:
+            return reject(f"too few cube points ({len(cloud)} < {params.cube.min_points})", mask=mask, cloud=cloud)
+        faces = extract_faces(cloud.points, cloud.normals, params.faces, np.random.default_rng(seed))
+        watch.lap("faces")
+        report = fit_cube_report(faces, serial, position, edge_m, params.cube)
+        watch.lap("cube")
+    except CalibrationError as error:  # malformed frames (shapes that contradict their intrinsics, ...)
+        return reject(str(error))
+    return ObservationDiagnostics(report.result, mask, cloud, faces, report.outliers_removed, watch.timings_s)
+
+
+def observe_cube(
+    frames: Sequence[RGBDFrame],
+    position: str,
+    edge_m: float = CUBE_EDGE_M,
+    depth_scale_factor: float = 1.0,
+    params: FeatureParams | None = None,
+    seed: int = 0,
+) -> CubeObservation | RejectedObservation:
+    """The cube as one camera saw it in a burst of frames at one position.
+
+    ``frames``: a burst of RGB-D frames from one camera (depth (H, W) uint16, colour (h, w, 3)
+    uint8, any resolutions); ``edge_m`` the cube's edge in metres; ``depth_scale_factor``
+    multiplies every depth (per-camera scale correction); ``seed`` seeds the face clustering.
+    Returns a :class:`CubeObservation` in the depth sensor's frame, or a
+    :class:`RejectedObservation` naming the reason (no colour stream, no cube, too few points,
+    faces missing or not orthogonal, residual too large, malformed frames). Never raises for bad
+    data.
+    """
+    return observe_cube_with_diagnostics(frames, position, edge_m, depth_scale_factor, params, seed).result
