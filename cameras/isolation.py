@@ -7,6 +7,7 @@ breaks its whole pool, so the tasks that were in flight are retried once in a fr
 from __future__ import annotations
 
 import multiprocessing
+import os
 from collections.abc import Callable, Sequence
 from concurrent.futures import Future, ProcessPoolExecutor, as_completed
 from concurrent.futures.process import BrokenProcessPool
@@ -14,6 +15,9 @@ from typing import Any, TypeVar
 
 Result = TypeVar("Result")
 ATTEMPTS = 2  # a task whose worker crashed is tried once more
+# Workers already run one per core; a multi-threaded BLAS in each oversubscribes the cores and
+# stalls (a cube fit went from 12 ms to 350 ms under load). Spawned children read these at start.
+SINGLE_THREAD_ENV = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 
 
 class WorkerCrashedError(RuntimeError):
@@ -34,6 +38,8 @@ def map_isolated(
     results: dict[int, Result | BaseException] = {}
     pending = list(range(len(tasks)))
     context = multiprocessing.get_context("spawn")  # never fork a process that may hold librealsense
+    for name, value in SINGLE_THREAD_ENV.items():
+        os.environ.setdefault(name, value)
     for _attempt in range(ATTEMPTS):
         if not pending:
             break
