@@ -1,0 +1,71 @@
+"""Issue 6's bound: capture 12 cameras x 4 frames at 848 x 480 from recordings and write them
+durably (temp file, fsync, rename, fsync of the folder) in at most 3 s (run: pytest bench -m bench -s).
+
+The source is a standard-booth recording set of one position with 4 frames per camera. The
+backend is opened (its reader processes started) before the clock starts, as the service keeps
+it open between captures; the figure also records that start-up and each summary level. The bound
+holds for the capture manager's default summary (segmentation); the three-face check (the whole
+cube model per camera) is measured too.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import pytest
+
+from bench.conftest import record
+from cameras.capture import CaptureManager, SummaryLevel
+from cameras.playback_backend import PlaybackBackend
+from cameras.recording_set import open_recording_set
+from cameras.synth import synthesize
+
+pytestmark = pytest.mark.bench
+
+CAPTURE_BUDGET_S = 3.0
+FRAMES = 4
+CAMERAS = 12
+ONE_POSITION = """\
+base = "standard"
+name = "capture-speed"
+frames_per_position = 4
+[cube]
+heights_m = [1.50]
+captures_per_height = 1
+"""
+
+
+@pytest.fixture(scope="module")
+def one_position_set(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    folder = tmp_path_factory.mktemp("capture-speed")
+    scenario = folder / "scenario.toml"
+    scenario.write_text(ONE_POSITION, encoding="utf-8")
+    synthesize(folder / "set", scenario=str(scenario), seed=1)
+    return folder / "set"
+
+
+def timed_capture(source: Path, session: Path, summary: SummaryLevel) -> tuple[float, float, int]:
+    """(open s, capture s, cameras written)."""
+    backend = PlaybackBackend(source, workers=2)
+    try:
+        started = time.perf_counter()
+        backend.open()
+        opened = time.perf_counter()
+        result = CaptureManager(backend, session, frames=FRAMES, summary=summary).capture(1)
+        return opened - started, time.perf_counter() - opened, len(result.written)
+    finally:
+        backend.close()
+
+
+def test_capturing_twelve_cameras_from_recordings_is_fast(one_position_set: Path, tmp_path: Path) -> None:
+    figures: dict[str, float] = {}
+    for summary in (SummaryLevel.NONE, SummaryLevel.SEGMENTATION, SummaryLevel.FACES):
+        open_s, capture_s, written = timed_capture(one_position_set, tmp_path / summary.value, summary)
+        assert written == CAMERAS
+        figures[f"open_s[{summary}]"] = round(open_s, 2)
+        figures[f"capture_s[{summary}]"] = round(capture_s, 2)
+    session = open_recording_set(tmp_path / SummaryLevel.FACES.value)
+    assert len(session.positions["h01-c1"]) == CAMERAS
+    record("capture_speed", {"cameras": CAMERAS, "frames": FRAMES, "resolution": "848x480", **figures})
+    assert figures[f"capture_s[{SummaryLevel.SEGMENTATION}]"] <= CAPTURE_BUDGET_S, "the default summary level"
