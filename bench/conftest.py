@@ -1,8 +1,9 @@
-"""Benchmarks share one rendered standard booth per session (rendering it is itself measured)."""
+"""Benchmarks share one rendered booth per scenario per session (rendering the standard one is itself measured)."""
 
 from __future__ import annotations
 
 import json
+import os
 import time
 from pathlib import Path
 
@@ -11,7 +12,18 @@ import pytest
 from cameras.synth import synthesize
 
 RESULTS = Path(__file__).parent / "results"
+# Optional: a folder with already rendered sets (<folder>/quick, standard, hard, rendered with the
+# seeds below) to measure instead of rendering them again; the render time is then not recorded.
+REUSE_SETS_ENV = "BENCH_SETS_DIR"
 STANDARD_SEED = 1
+QUICK_SEED = 11  # the quick set the tests use
+HARD_SEED = 1
+
+
+def _reused(name: str) -> Path | None:
+    folder = os.environ.get(REUSE_SETS_ENV)
+    candidate = Path(folder) / name if folder else None
+    return candidate if candidate is not None and (candidate / "booth.toml").is_file() else None
 
 
 def record(name: str, values: dict) -> None:
@@ -22,7 +34,27 @@ def record(name: str, values: dict) -> None:
 
 
 @pytest.fixture(scope="session")
+def quick_set(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    if (reused := _reused("quick")) is not None:
+        return reused
+    out = tmp_path_factory.mktemp("bench") / "quick"
+    synthesize(out, scenario="quick", seed=QUICK_SEED)
+    return out
+
+
+@pytest.fixture(scope="session")
+def hard_set(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    if (reused := _reused("hard")) is not None:
+        return reused
+    out = tmp_path_factory.mktemp("bench") / "hard"
+    synthesize(out, scenario="hard", seed=HARD_SEED)
+    return out
+
+
+@pytest.fixture(scope="session")
 def standard_set(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    if (reused := _reused("standard")) is not None:
+        return reused
     out = tmp_path_factory.mktemp("bench") / "standard"
     started = time.perf_counter()
     summary = synthesize(out, scenario="standard", seed=STANDARD_SEED)

@@ -12,6 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from calibration.cube_symmetry import cube_rotations
+from calibration.depth_model import DepthCorrection
 from calibration.metrics import Table1
 from calibration.observation import RejectedObservation
 
@@ -36,6 +37,23 @@ class CameraCalibration:
     residual_deg: float | None
     observations: int
     positions: tuple[str, ...]
+    # Added by the global method (None / "unchecked" for methods that do not estimate them):
+    # the estimated depth correction, applied on top of ``depth_scale``; the formal 1-sigma pose
+    # uncertainty from the Jacobian; the held-out error (cube centre distance and rotation angle to
+    # the other cameras at positions left out of the solve, RMS); and the verdict
+    # ("ok" | "weak" | "failed") with its reason.
+    depth_correction: DepthCorrection | None = None
+    uncertainty_deg: float | None = None
+    uncertainty_mm: float | None = None
+    heldout_mm: float | None = None
+    heldout_deg: float | None = None
+    verdict: str = "unchecked"
+    verdict_reason: str = ""
+
+    @property
+    def total_depth_scale(self) -> float:
+        """The factor that takes recorded depth to true depth (booth.toml's factor times the estimate)."""
+        return self.depth_scale * (self.depth_correction.scale if self.depth_correction is not None else 1.0)
 
 
 @dataclass(frozen=True, slots=True)

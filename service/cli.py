@@ -91,6 +91,7 @@ def _calibrate(args: argparse.Namespace) -> int:
         Path(args.report) if args.report else None,
         args.workers,
         args.force,
+        depth_self_calibration=args.depth_self_calibration,
     )
 
 
@@ -103,7 +104,19 @@ def _add_calibrate(commands: argparse._SubParsersAction) -> None:
     )
     parser.add_argument("recordings", help="a recording-set folder (booth.toml + <position>/<serial>.bag|.db3)")
     parser.add_argument("--out", required=True, help="extrinsics JSON to write")
-    parser.add_argument("--method", default="paper", choices=["paper"], help="calibration method (default: paper)")
+    parser.add_argument(
+        "--method",
+        default="global",
+        choices=["global", "paper"],
+        help="global: the paper's graph solution refined by one global least squares with per-camera depth "
+        "self-calibration, checked on held-out positions; paper: the graph solution alone (default: global)",
+    )
+    parser.add_argument(
+        "--no-depth-self-calibration",
+        dest="depth_self_calibration",
+        action="store_false",
+        help="global method with rigid poses and one depth scale per camera only (no depth field)",
+    )
     parser.add_argument("--report", help="also write a Markdown report with plots into this folder")
     parser.add_argument("--workers", type=int, default=2, help="worker processes (default: 2)")
     parser.add_argument("--force", action="store_true", help="replace an existing --out file")

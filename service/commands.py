@@ -3,24 +3,36 @@
 from __future__ import annotations
 
 import sys
+from collections import Counter
+from collections.abc import Mapping
 from pathlib import Path
 
 import numpy as np
 
+from calibration.depth_model import DepthCorrection, correct_observations
 from calibration.features import FeatureParams
 from calibration.metrics import ground_truth_errors, hausdorff_distance, wasserstein_distance
 from calibration.observation import CubeObservation
+from calibration.refinement import RefinementParams
 from calibration.transforms import rotation_angle_deg, translation_distance_m
+from calibration.uncertainty import UNCHECKED
 from cameras.errors import CameraError
 from cameras.recording_set import GROUND_TRUTH_FILE, load_ground_truth, open_recording_set
 from service.exports import merged_cube_cloud, write_ply, write_text_atomically
 from service.extrinsics_document import (
+    ExtrinsicsDocument,
     document_from_result,
     dump_extrinsics,
     load_extrinsics,
     to_calibmarker,
 )
-from service.pipeline import CalibrationRun, extract_observations, run_calibration, segmentation_params
+from service.pipeline import (
+    CalibrationRun,
+    depth_intrinsics,
+    extract_observations,
+    run_calibration,
+    segmentation_params,
+)
 from service.progress import ProgressBar
 from service.report import write_report
 
@@ -45,16 +57,25 @@ def _print_summary(run: CalibrationRun, out: Path) -> None:
         errors = ground_truth_errors(result.transforms, truth.T_reference_from_camera, result.reference_camera)
         print(f"  against ground truth: worst {errors.max_rotation_deg:.3f} deg / {errors.max_translation_mm:.2f} mm,"
               f" mean {errors.mean_rotation_deg:.3f} deg / {errors.mean_translation_mm:.2f} mm")
+    verdicts = Counter(camera.verdict for camera in result.cameras if camera.verdict != UNCHECKED)
+    if verdicts:
+        print("  verdicts (held-out positions): " + ", ".join(f"{count} {name}" for name, count in verdicts.items()))
     stages = ", ".join(f"{name} {seconds:.1f} s" for name, seconds in run.stage_times_s.items())
     print(f"  time: {stages}")
 
 
 def calibrate_command(recordings: Path, out: Path, method: str, report: Path | None, workers: int,
-                      force: bool) -> int:
-    """Run a calibration, write the document (atomically) and optionally the report."""
+                      force: bool, depth_self_calibration: bool = True) -> int:
+    """Run a calibration, write the document (atomically) and optionally the report.
+
+    ``depth_self_calibration`` (global method only): estimate a depth field per camera besides
+    its scale.
+    """
     if out.exists() and not force:
         raise CameraError(f"{out}: already exists; pass --force to replace it")
-    run = run_calibration(recordings, method, workers, progress=lambda stage: ProgressBar(f"{stage:>10}"))
+    refinement = RefinementParams(depth_self_calibration=depth_self_calibration)
+    run = run_calibration(recordings, method, workers, progress=lambda stage: ProgressBar(f"{stage:>10}"),
+                          refinement_params=refinement)
     source = {"session": str(recordings), "positions": len(run.recordings.positions),
               "recordings": run.recordings.recording_count}
     document = document_from_result(run.result, source)
@@ -67,14 +88,26 @@ def calibrate_command(recordings: Path, out: Path, method: str, report: Path | N
     return EXIT_OK if calibrated_others else EXIT_NOTHING_USABLE
 
 
-def _cube_clouds(recordings: Path, transforms: list[dict[str, np.ndarray]],
-                 workers: int) -> list[tuple[np.ndarray, np.ndarray]]:
+def _cube_clouds(recordings: Path, transforms: list[dict[str, np.ndarray]], workers: int,
+                 corrections: list[Mapping[str, DepthCorrection]] | None = None) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Merged cube clouds of a recording set under each calibration (with its depth corrections)."""
     recording_set = open_recording_set(recordings)
     params = FeatureParams(segmentation=segmentation_params(recording_set.booth))
     outcomes = extract_observations(recording_set, params, workers, ProgressBar("  features"))
     observations = [o.result for o in outcomes if isinstance(o.result, CubeObservation)]
     order = list(recording_set.booth.serials)
-    return [merged_cube_cloud(observations, camera_poses, order) for camera_poses in transforms]
+    intrinsics = depth_intrinsics(outcomes)
+    clouds = []
+    for k, camera_poses in enumerate(transforms):
+        corrected = correct_observations(observations, corrections[k], intrinsics) if corrections else observations
+        clouds.append(merged_cube_cloud(corrected, camera_poses, order))
+    return clouds
+
+
+def document_corrections(document: ExtrinsicsDocument) -> dict[str, DepthCorrection]:
+    """The depth corrections a document carries (global method), per serial."""
+    return {camera.serial: DepthCorrection.from_dict(camera.depth_correction)
+            for camera in document.cameras if camera.depth_correction is not None}
 
 
 def export_command(extrinsics: Path, fmt: str, out: Path | None, recordings: Path | None, workers: int) -> int:
@@ -90,7 +123,7 @@ def export_command(extrinsics: Path, fmt: str, out: Path | None, recordings: Pat
         return EXIT_OK
     if out is None or recordings is None:
         raise CameraError("export --format ply needs --recordings DIR and --out FILE.ply")
-    points, owners = _cube_clouds(recordings, [document.transforms()], workers)[0]
+    points, owners = _cube_clouds(recordings, [document.transforms()], workers, [document_corrections(document)])[0]
     write_ply(out, points, owners)
     print(f"wrote {out}: {len(points)} points from {len(set(owners.tolist()))} cameras")
     return EXIT_OK
@@ -108,9 +141,9 @@ def compare_command(a: Path, b: Path, recordings: Path, workers: int) -> int:
     for serial in sorted(set(transforms_a) ^ set(transforms_b)):
         print(f"{serial:>14} only in {'A' if serial in transforms_a else 'B'}")
     common = set(transforms_a) & set(transforms_b)
-    (cloud_a, _), (cloud_b, _) = _cube_clouds(
-        recordings, [{s: m for s, m in poses.items() if s in common} for poses in (transforms_a, transforms_b)], workers
-    )
+    shared = [{s: m for s, m in poses.items() if s in common} for poses in (transforms_a, transforms_b)]
+    corrections = [document_corrections(first), document_corrections(second)]
+    (cloud_a, _), (cloud_b, _) = _cube_clouds(recordings, shared, workers, corrections)
     if len(cloud_a) == 0 or len(cloud_a) != len(cloud_b):
         raise CameraError(f"{recordings}: the two calibrations do not reconstruct the same cameras' cube points")
     hausdorff = hausdorff_distance(cloud_a, cloud_b) * M_TO_MM

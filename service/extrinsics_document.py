@@ -23,7 +23,16 @@ DOCUMENT_UNITS = "metres"
 
 
 class CameraExtrinsics(BaseModel):
-    """One camera's entry: its pose in the reference camera's frame and how well it is known."""
+    """One camera's entry: its pose in the reference camera's frame and how well it is known.
+
+    ``depth_scale`` is the factor that takes the camera's recorded depth to true depth (booth.toml's
+    fixed factor times the global method's estimate). The global method adds ``depth_correction``
+    (``DepthCorrection.to_dict``: the scale it estimated on top of booth.toml's factor and the smooth
+    field over the image, whose formula it states), the formal 1-sigma ``uncertainty_deg`` /
+    ``uncertainty_mm``, the ``heldout_mm`` / ``heldout_deg`` error on positions left out of the
+    solve, and ``verdict`` ("ok", "weak", "failed"; "unchecked" for the paper method) with its
+    ``verdict_reason``.
+    """
 
     model_config = ConfigDict(extra="allow")
 
@@ -35,6 +44,13 @@ class CameraExtrinsics(BaseModel):
     residual_mm: float | None = None
     residual_deg: float | None = None
     observations: int = Field(0, ge=0)
+    depth_correction: dict[str, Any] | None = None
+    uncertainty_deg: float | None = None
+    uncertainty_mm: float | None = None
+    heldout_mm: float | None = None
+    heldout_deg: float | None = None
+    verdict: str = "unchecked"
+    verdict_reason: str = ""
 
     @field_validator("T_reference_from_camera")
     @classmethod
@@ -136,8 +152,12 @@ def document_from_result(result: CalibrationResult, source: dict[str, Any], vers
         CameraExtrinsics(
             serial=camera.serial, row=camera.row, col=camera.col,
             T_reference_from_camera=np.asarray(camera.T_reference_from_camera).tolist(),
-            depth_scale=camera.depth_scale, residual_mm=camera.residual_mm, residual_deg=camera.residual_deg,
+            depth_scale=camera.total_depth_scale, residual_mm=camera.residual_mm, residual_deg=camera.residual_deg,
             observations=camera.observations,
+            depth_correction=camera.depth_correction.to_dict() if camera.depth_correction is not None else None,
+            uncertainty_deg=camera.uncertainty_deg, uncertainty_mm=camera.uncertainty_mm,
+            heldout_mm=camera.heldout_mm, heldout_deg=camera.heldout_deg,
+            verdict=camera.verdict, verdict_reason=camera.verdict_reason,
         )
         for camera in result.cameras
     ]

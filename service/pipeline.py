@@ -1,21 +1,26 @@
 """One calibration run over a recording set: read, extract the cube per observation, solve, measure.
 
 Reading and feature extraction run together in crash-isolated worker processes (both cores), one
-task per camera per position, so only small cube observations cross process boundaries.
+task per camera per position, so only small cube observations cross process boundaries. The
+global method (the default) starts from the paper's graph solution and refines it in one more
+worker process: that process gets a single-threaded BLAS, which the sparse solver's many small
+vector operations need on a loaded machine (a multi-threaded BLAS made it 2-3x slower).
 """
 
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, fields, replace
 from pathlib import Path
 
 import numpy as np
 
+from calibration.camera_model import Intrinsics
 from calibration.features import FeatureParams, observe_cube_with_diagnostics
 from calibration.graph_calibration import GraphParams, calibrate_paper
 from calibration.observation import CubeObservation, RejectedObservation
+from calibration.refinement import RefinementParams, assemble_result, can_refine, refine_global_details
 from calibration.result import CalibrationResult
 from calibration.segmentation import SegmentationParams
 from cameras.booth_config import BoothConfig
@@ -24,29 +29,36 @@ from cameras.isolation import map_isolated
 from cameras.playback import read_recording
 from cameras.recording_set import RecordingSet, open_recording_set
 
-METHODS = ("paper",)
+METHODS = ("global", "paper")
+DEFAULT_METHOD = "global"  # issue 5: the global refinement with depth self-calibration
 ProgressFactory = Callable[[str], Callable[[int, int], None]]
 
 
 @dataclass(frozen=True, slots=True)
 class ObservationOutcome:
-    """One camera at one position after feature extraction, with stage times in seconds."""
+    """One camera at one position after feature extraction, with stage times in seconds, and the
+    recording's depth intrinsics (None if it could not be read)."""
 
     serial: str
     position: str
     result: CubeObservation | RejectedObservation
     timings_s: Mapping[str, float]
+    depth_intrinsics: Intrinsics | None = None
 
 
 @dataclass(frozen=True, slots=True, eq=False)
 class CalibrationRun:
-    """Everything one run produced: the solution, every observation, and where the time went (s)."""
+    """Everything one run produced: the solution, every observation, and where the time went (s).
+
+    ``initial`` is the paper's graph solution the global method started from (None for "paper").
+    """
 
     recordings: RecordingSet
     method: str
     result: CalibrationResult
     outcomes: tuple[ObservationOutcome, ...]
     stage_times_s: dict[str, float]
+    initial: CalibrationResult | None = None
 
     @property
     def observations(self) -> list[CubeObservation]:
@@ -55,6 +67,11 @@ class CalibrationRun:
     @property
     def rejected(self) -> list[RejectedObservation]:
         return [o.result for o in self.outcomes if isinstance(o.result, RejectedObservation)]
+
+    @property
+    def depth_intrinsics(self) -> dict[str, Intrinsics]:
+        """Depth intrinsics per serial, from its recordings."""
+        return depth_intrinsics(self.outcomes)
 
     def feature_stage_means_s(self) -> dict[str, float]:
         """Mean seconds per observation of each feature-extraction stage."""
@@ -89,7 +106,8 @@ def observe_recording(path: Path, serial: str, position: str, edge_m: float, dep
     diagnostics = observe_cube_with_diagnostics(
         recording.frames(), position, edge_m, depth_scale_factor, params, seed, clock=time.perf_counter
     )
-    return ObservationOutcome(serial, position, diagnostics.result, {"read": read_s, **diagnostics.timings_s})
+    timings = {"read": read_s, **diagnostics.timings_s}
+    return ObservationOutcome(serial, position, diagnostics.result, timings, recording.depth_intrinsics)
 
 
 def extract_observations(recordings: RecordingSet, params: FeatureParams, workers: int = 2,
@@ -111,11 +129,58 @@ def extract_observations(recordings: RecordingSet, params: FeatureParams, worker
     return outcomes
 
 
-def run_calibration(root: Path, method: str = "paper", workers: int = 2,
+def depth_intrinsics(outcomes: Sequence[ObservationOutcome]) -> dict[str, Intrinsics]:
+    """Depth intrinsics per serial (the first recording that had them; a camera's never change)."""
+    found: dict[str, Intrinsics] = {}
+    for outcome in outcomes:
+        if outcome.depth_intrinsics is not None:
+            found.setdefault(outcome.serial, outcome.depth_intrinsics)
+    return found
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class RefinementOutcome:
+    """What the refinement worker sends back: the result and its stage times in seconds."""
+
+    result: CalibrationResult
+    timings_s: dict[str, float]
+
+
+def refine_in_worker(observations: Sequence[CubeObservation], initial: CalibrationResult,
+                     rows: tuple[tuple[str, ...], ...], params: RefinementParams,
+                     intrinsics: Mapping[str, Intrinsics]) -> RefinementOutcome:
+    """The global refinement (runs in a worker process with a single-threaded BLAS)."""
+    if not can_refine(initial):
+        return RefinementOutcome(replace(initial, method="global"), {})
+    details = refine_global_details(observations, initial, params, intrinsics, clock=time.perf_counter)
+    started = time.perf_counter()
+    result = assemble_result(initial, details, rows, intrinsics)
+    timings = dict(details.timings_s)
+    timings["global_refinement"] = timings.get("global_refinement", 0.0) + time.perf_counter() - started
+    return RefinementOutcome(result, timings)
+
+
+def refine(observations: Sequence[CubeObservation], initial: CalibrationResult, booth: BoothConfig,
+           params: RefinementParams, intrinsics: Mapping[str, Intrinsics]) -> RefinementOutcome:
+    """Run :func:`refine_in_worker` in one isolated worker process; its errors are raised here."""
+    task = (list(observations), initial, booth.rows, params, dict(intrinsics))
+    (outcome,) = map_isolated(refine_in_worker, [task], workers=1)
+    if isinstance(outcome, BaseException):
+        raise outcome
+    return outcome
+
+
+def run_calibration(root: Path, method: str = DEFAULT_METHOD, workers: int = 2,
                     progress: ProgressFactory | None = None,
                     feature_params: FeatureParams | None = None,
-                    graph_params: GraphParams | None = None) -> CalibrationRun:
-    """Calibrate the recording set at ``root`` with ``method``; bad observations are data, not errors."""
+                    graph_params: GraphParams | None = None,
+                    refinement_params: RefinementParams | None = None) -> CalibrationRun:
+    """Calibrate the recording set at ``root`` with ``method``; bad observations are data, not errors.
+
+    ``"global"`` (default): the paper's graph solution refined by one global least squares with
+    per-camera depth self-calibration, checked on held-out positions (``refinement_params``, e.g.
+    ``depth_self_calibration=False``); ``"paper"``: the graph solution alone.
+    """
     if method not in METHODS:
         raise CameraError(f"unknown method {method!r} (available: {', '.join(METHODS)})")
     recordings = open_recording_set(Path(root))
@@ -132,4 +197,8 @@ def run_calibration(root: Path, method: str = "paper", workers: int = 2,
         observations, booth.rows, booth.reference, booth.depth_scale, graph_params or GraphParams(), rejected
     )
     times["graph_calibration"] = time.perf_counter() - started
-    return CalibrationRun(recordings, method, result, tuple(outcomes), times)
+    if method == "paper":
+        return CalibrationRun(recordings, method, result, tuple(outcomes), times)
+    refined = refine(observations, result, booth, refinement_params or RefinementParams(), depth_intrinsics(outcomes))
+    times.update(refined.timings_s)
+    return CalibrationRun(recordings, method, refined.result, tuple(outcomes), times, initial=result)

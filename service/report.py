@@ -9,6 +9,8 @@ import numpy as np
 from matplotlib.figure import Figure  # no pyplot: reports render headless with no global state
 
 from calibration.metrics import GroundTruthErrors, GroupMetrics, ground_truth_errors
+from calibration.refinement import OUTLIER_PREFIX
+from calibration.uncertainty import UNCHECKED
 from cameras.recording_set import GroundTruth
 from service.pipeline import CalibrationRun
 
@@ -16,6 +18,7 @@ REPORT_FILE = "report.md"
 POSES_PLOT = "camera_poses.png"
 ARROW_LENGTH_M = 0.25  # viewing-direction arrows in the pose plots
 PLOT_DPI = 110
+PERCENT = 100.0
 
 
 def _fmt(value: float | None, digits: int = 2) -> str:
@@ -63,15 +66,24 @@ def plot_camera_poses(run: CalibrationRun, path: Path, truth: GroundTruth | None
     figure.savefig(path, dpi=PLOT_DPI)
 
 
+def _percent(value: float | None) -> str:
+    return "-" if value is None else f"{value * PERCENT:.3f}"
+
+
 def _camera_table(run: CalibrationRun, errors: GroundTruthErrors | None) -> list[str]:
-    header = "| camera | row | col | residual mm | residual deg | observations | depth scale |"
-    rule = "| --- | --- | --- | --- | --- | --- | --- |"
+    header = ("| camera | row | col | residual mm | residual deg | observations | depth scale | field RMS % | "
+              "1-sigma deg | 1-sigma mm | held-out mm | held-out deg | verdict |")
+    rule = "| --- " * 13 + "|"
     if errors is not None:
         header, rule = header + " error vs truth deg | error vs truth mm |", rule + " --- | --- |"
     lines = [header, rule]
     for camera in run.result.cameras:
+        correction = camera.depth_correction
         line = (f"| {camera.serial} | {camera.row} | {camera.col} | {_fmt(camera.residual_mm)} | "
-                f"{_fmt(camera.residual_deg, 3)} | {camera.observations} | {camera.depth_scale:.4f} |")
+                f"{_fmt(camera.residual_deg, 3)} | {camera.observations} | {camera.total_depth_scale:.5f} | "
+                f"{_percent(correction.field_rms if correction and correction.has_field else None)} | "
+                f"{_fmt(camera.uncertainty_deg, 4)} | {_fmt(camera.uncertainty_mm, 3)} | "
+                f"{_fmt(camera.heldout_mm)} | {_fmt(camera.heldout_deg, 3)} | {camera.verdict} |")
         if errors is not None:
             error = errors.camera(camera.serial)
             line += f" {error.rotation_deg:.3f} | {error.translation_mm:.2f} |"
@@ -89,6 +101,33 @@ def _table1(groups: list[GroupMetrics]) -> list[str]:
     return lines
 
 
+def _outlier_stage(reason: str) -> str:
+    return "global solve outlier" if reason.startswith(OUTLIER_PREFIX) else "RANSAC outlier"
+
+
+def _verdicts(run: CalibrationRun) -> list[str]:
+    """Why each camera got its verdict (the global method checks cameras on held-out positions)."""
+    checked = [camera for camera in run.result.cameras if camera.verdict != UNCHECKED]
+    if not checked:
+        return []
+    lines = ["## Verdicts (held-out positions)", "",
+             "Positions were left out of the solve in folds and predicted; a camera's held-out error is its cube's "
+             "distance and angle to the other cameras' cube there (RMS). Depth fields are kept only for cameras "
+             "whose held-out error they lower.", "", "| camera | verdict | reason |", "| --- | --- | --- |"]
+    lines += [f"| {camera.serial} | {camera.verdict} | {camera.verdict_reason} |" for camera in checked]
+    return [*lines, ""]
+
+
+def _baseline(run: CalibrationRun, truth: GroundTruth | None) -> list[str]:
+    """The paper's graph solution the global method started from, against ground truth."""
+    if run.initial is None or truth is None or not run.initial.cameras:
+        return []
+    errors = ground_truth_errors(run.initial.transforms, truth.T_reference_from_camera, run.initial.reference_camera)
+    return [f"The paper's graph solution it started from: worst camera {errors.max_rotation_deg:.3f} deg / "
+            f"{errors.max_translation_mm:.2f} mm, mean {errors.mean_rotation_deg:.3f} deg / "
+            f"{errors.mean_translation_mm:.2f} mm.", ""]
+
+
 def _problems(run: CalibrationRun) -> list[str]:
     lines = ["## Observations left out", ""]
     rejected = sorted(run.rejected, key=lambda r: (r.position, r.serial))
@@ -97,7 +136,7 @@ def _problems(run: CalibrationRun) -> list[str]:
         return [*lines, "None: every camera found the cube at every position it recorded.", ""]
     lines += ["| position | camera | stage | reason |", "| --- | --- | --- | --- |"]
     lines += [f"| {r.position} | {r.serial} | feature extraction | {r.reason} |" for r in rejected]
-    lines += [f"| {o.position} | {o.serial} | RANSAC outlier | {o.reason} |" for o in outliers]
+    lines += [f"| {o.position} | {o.serial} | {_outlier_stage(o.reason)} | {o.reason} |" for o in outliers]
     return [*lines, ""]
 
 
@@ -121,7 +160,9 @@ def write_report(run: CalibrationRun, out_dir: Path, truth: GroundTruth | None =
         lines += [f"Against ground truth: worst camera {errors.max_rotation_deg:.3f} deg / "
                   f"{errors.max_translation_mm:.2f} mm, mean {errors.mean_rotation_deg:.3f} deg / "
                   f"{errors.mean_translation_mm:.2f} mm.", ""]
+        lines += _baseline(run, truth)
     lines += ["## Cameras", "", *_camera_table(run, errors), ""]
+    lines += _verdicts(run)
     groups = [*result.metrics.rows, *result.metrics.row_pairs, result.metrics.total]
     lines += ["## Paper metrics (Table 1: cube reconstructed with this calibration)", "", *_table1(groups), ""]
     lines += _problems(run)

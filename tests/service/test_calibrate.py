@@ -35,7 +35,7 @@ def quick_set(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def calibrated(quick_set: Path, tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
     folder = tmp_path_factory.mktemp("calibrated")
     out, report = folder / "extrinsics.json", folder / "report"
-    assert main(["calibrate", str(quick_set), "--out", str(out), "--report", str(report)]) == 0
+    assert main(["calibrate", str(quick_set), "--out", str(out), "--report", str(report), "--method", "paper"]) == 0
     return out, report
 
 

@@ -1,0 +1,976 @@
+"""The global method: one sparse least squares over every camera pose, cube pose and depth model.
+
+Starting from the graph solution (its resolved symmetries and cube poses put every observation in
+one labelling per position), every camera's ``T_reference_from_camera`` (the reference camera's
+fixed at identity), every position's ``T_reference_from_cube`` and every camera's depth correction
+(a scale, and a smooth field where the data constrain it, see ``calibration.depth_model``) are
+solved together. Each residual is one (subsampled) face point's distance to its face plane of the
+known cube model; point ``p`` of camera ``c`` at position ``k``::
+
+    q = p * s_c * (1 + field_c(u, v))                       corrected point, camera frame
+    r = n_k . (R_c q + t_c - t_k) - edge / 2                n_k = R_k n: face normal, reference frame
+    rho = r / (s_c * (1 + field_c(u, v)))                   in the sensor's own units
+
+Dividing by the correction is the maximum-likelihood weighting for noise that lives in the sensor's
+units; measured in the corrected frame, shrinking every camera's points would shrink the noise too
+and the solver would lower every scale (DESIGN.md section 6). The known edge fixes every scale,
+the reference camera's included, and the cube's right angles seen from several positions and by
+several cameras fix the field's tilt, which would otherwise pass for a camera rotation. The field's
+coefficients have a Tikhonov prior so that where the cube never was the field stays near zero.
+Nothing is chained row to row. Observations still far off after the solve are dropped and the
+problem is solved once more.
+
+The default method (:func:`refine_global`) solves with rigid poses and scales first, then with the
+depth fields, checks both on held-out positions (``calibration.uncertainty``) and keeps each
+camera's field only where its held-out error improves.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+from scipy.optimize import OptimizeResult, least_squares
+from scipy.sparse import coo_matrix, csr_matrix, identity
+
+from calibration.camera_model import Intrinsics
+from calibration.cube_symmetry import cube_rotations
+from calibration.depth_model import (
+    DEFAULT_FIELD_ORDER,
+    DepthCorrection,
+    correct_observations,
+    exp_so3,
+    field_basis,
+    field_terms,
+    normalised_pixels,
+)
+from calibration.errors import CalibrationError
+from calibration.metrics import M_TO_MM, PositionReconstruction, reconstruct_positions, table1_from_reconstructions
+from calibration.observation import CubeObservation
+from calibration.result import (
+    CalibrationResult,
+    CubePose,
+    OutlierObservation,
+    UncalibratedCamera,
+)
+from calibration.transforms import make_transform
+from calibration.uncertainty import (
+    FoldModel,
+    HeldOutError,
+    PoseUncertainty,
+    holdout_check,
+    holdout_folds,
+    pose_uncertainty,
+    verdict,
+)
+
+METHOD = "global"
+OUTLIER_PREFIX = "global solve"  # how the reasons of the observations this method drops begin
+POSE_PARAMS = 6  # rotation vector (rad) then translation (m)
+CAMERA_FIXED = 7  # a camera block's entries before its field: rotation (3), translation (3), scale (1)
+SCALE_ENTRY = 6  # index of the scale within a camera block
+SMALL_ANGLE_RAD = 1e-8  # below this the series of the SO(3) left Jacobian is exact to double precision
+# Relative ridge on a block's Gram matrix before whitening: keeps the Cholesky factor defined for a
+# block the data barely constrain, far below any information the data carry.
+GRAM_REGULARISATION = 1e-12
+SOLVER_TOLERANCE = 1e-10  # ftol / xtol / gtol: relative changes far below the noise
+# The inner sparse solver (LSMR) must solve each Gauss-Newton step accurately: with its default
+# tolerance the steps are poor and the outer iterations run into the hundreds.
+LSMR_TOLERANCE = 1e-10
+ROBUST_LOSSES = ("linear", "soft_l1", "huber", "cauchy", "arctan")  # what scipy's least_squares offers
+
+
+@dataclass(frozen=True, slots=True)
+class RefinementParams:
+    """Settings of the global refinement; metres unless named otherwise.
+
+    ``depth_self_calibration``: estimate a smooth depth field per camera besides its scale (off:
+    rigid poses and one scale per camera). ``field_order``: highest cosine order of the field;
+    ``field_prior_rms``: the Tikhonov prior's standard deviation of each field coefficient
+    (relative depth); ``min_field_observations``: a camera's field is only free with this many
+    observations. ``max_points_per_face`` face points per face enter the solve (seeded subsample),
+    ``holdout_points_per_face`` in the held-out check's solves.
+    ``robust_loss`` / ``robust_scale_m``: scipy's loss and its scale (quadratic below it);
+    ``point_sigma_m`` is the noise of one point residual, which weighs the prior against the data.
+    An observation whose RMS residual exceeds ``outlier_factor`` times the median and
+    ``outlier_floor_m`` is dropped before the second solve. ``holdout_folds``: folds over positions
+    of the held-out check (0: no check, every eligible field is kept); a camera keeps its field
+    only where its held-out error with the field is below its error without, plus
+    ``field_tolerance_mm``. ``max_evaluations`` caps each solve.
+    """
+
+    depth_self_calibration: bool = True
+    field_order: int = DEFAULT_FIELD_ORDER
+    field_prior_rms: float = 0.002  # twice the ~0.1 % RMS of D4xx non-flatness: the prior barely pulls
+    min_field_observations: int = 4  # two per cube band is the least that pins a tilt in each band
+    max_points_per_face: int = 300
+    holdout_points_per_face: int = 100  # the held-out check compares models: fewer points suffice
+    robust_loss: str = "soft_l1"
+    robust_scale_m: float = 0.003  # ~1.5 x the D4xx depth noise at the cube's distance
+    point_sigma_m: float = 0.002  # ~ D4xx depth noise at 1-1.5 m
+    # Good observations' RMS residuals spread to about twice their median (0.6-1 mm on the virtual
+    # booth's sets, worst 1.2-2.1 mm).
+    outlier_factor: float = 3.0
+    outlier_floor_m: float = 0.0025
+    max_evaluations: int = 30  # warm-started solves converge in 3-10
+    holdout_folds: int = 4
+    field_tolerance_mm: float = 0.0
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.robust_loss not in ROBUST_LOSSES:
+            raise CalibrationError(f"RefinementParams.robust_loss={self.robust_loss!r} is not one of {ROBUST_LOSSES}")
+        for name in ("field_prior_rms", "robust_scale_m", "point_sigma_m", "outlier_factor", "outlier_floor_m"):
+            value = getattr(self, name)
+            if not np.isfinite(value) or value <= 0:
+                raise CalibrationError(f"RefinementParams.{name} must be finite and > 0, got {value}")
+        if (
+            min(self.max_points_per_face, self.holdout_points_per_face) < 3
+            or self.max_evaluations < 1
+            or (self.holdout_folds < 0)
+        ):
+            raise CalibrationError(
+                "RefinementParams needs max_points_per_face >= 3, max_evaluations >= 1 and holdout_folds >= 0"
+            )
+        if self.holdout_folds == 1:
+            raise CalibrationError("RefinementParams.holdout_folds must be 0 (off) or >= 2")
+        field_terms(self.field_order)  # validates the order
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class CameraState:
+    """A camera's estimate: ``T_reference_from_camera`` (4, 4) and its depth correction."""
+
+    T_reference_from_camera: np.ndarray
+    correction: DepthCorrection
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class Problem:
+    """One least-squares problem, flattened for vectorised residuals.
+
+    Cameras ``serials`` (index 0 is the booth reference, fixed) with their depth image sizes
+    ``image_sizes`` ((width, height), (0, 0) without intrinsics); ``positions``; the used
+    ``observations`` with their camera and position index ``obs_camera``, ``obs_position`` (O,).
+    Per point (N,): ``points`` (N, 3) metres in the camera frame, ``normals`` (N, 3) its face's
+    normal in the common cube labelling, ``half_edges`` (N,) metres, ``owner`` (N,) observation
+    index, ``basis`` (N, K) the field's basis (zeros without intrinsics). ``field_free`` (C,) bool:
+    whose field is solved. Starting values: ``camera_poses`` (C, 4, 4), ``cube_poses`` (P, 4, 4)
+    ``T_reference_from_cube``, ``scales`` (C,), ``fields`` (C, K). ``prior_weight`` (metres) turns
+    a field coefficient into its prior residual.
+    """
+
+    serials: tuple[str, ...]
+    image_sizes: tuple[tuple[int, int], ...]
+    positions: tuple[str, ...]
+    observations: tuple[CubeObservation, ...]
+    obs_camera: np.ndarray
+    obs_position: np.ndarray
+    points: np.ndarray
+    normals: np.ndarray
+    half_edges: np.ndarray
+    owner: np.ndarray
+    basis: np.ndarray
+    field_free: np.ndarray
+    camera_poses: np.ndarray
+    cube_poses: np.ndarray
+    scales: np.ndarray
+    fields: np.ndarray
+    prior_weight: float
+    field_order: int
+
+    @property
+    def point_camera(self) -> np.ndarray:
+        """Camera index (N,) of every point."""
+        return self.obs_camera[self.owner]
+
+    @property
+    def point_position(self) -> np.ndarray:
+        """Position index (N,) of every point."""
+        return self.obs_position[self.owner]
+
+    @property
+    def terms(self) -> int:
+        """Number K of field terms per camera."""
+        return self.basis.shape[1]
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class Layout:
+    """Where each unknown sits in the parameter vector.
+
+    A camera's block is contiguous: pose (6, not for the reference), scale (1), field (K, if free).
+    ``camera_columns`` (C, 7 + K) gives the column of each of a camera's padded entries (rotation,
+    translation, scale, field terms), -1 where not free; ``cube_columns`` (P, 6) likewise for the
+    cube poses, which follow the cameras.
+    """
+
+    camera_columns: np.ndarray
+    cube_columns: np.ndarray
+    size: int
+
+    @property
+    def camera_valid(self) -> np.ndarray:
+        """(C, 7 + K) bool: which padded camera entries are free."""
+        return self.camera_columns >= 0
+
+
+def make_layout(problem: Problem) -> Layout:
+    """The parameter layout (see :class:`Layout`)."""
+    valid = np.ones((len(problem.serials), CAMERA_FIXED + problem.terms), dtype=bool)
+    valid[0, :POSE_PARAMS] = False  # the reference camera's frame is the reference frame
+    valid[:, CAMERA_FIXED:] = problem.field_free[:, None]
+    # A camera without observations (only ever the reference) has nothing to fix its scale.
+    valid[:, SCALE_ENTRY] = np.bincount(problem.obs_camera, minlength=len(problem.serials)) > 0
+    columns = np.where(valid, np.cumsum(valid).reshape(valid.shape) - 1, -1)
+    start = int(valid.sum())
+    cube_columns = start + np.arange(len(problem.positions) * POSE_PARAMS).reshape(-1, POSE_PARAMS)
+    return Layout(columns, cube_columns, start + cube_columns.size)
+
+
+def _padded_start(problem: Problem, layout: Layout) -> np.ndarray:
+    padded = np.zeros(layout.camera_columns.shape)
+    padded[:, SCALE_ENTRY] = problem.scales
+    padded[:, CAMERA_FIXED:] = problem.fields
+    return padded
+
+
+def initial_vector(problem: Problem, layout: Layout) -> np.ndarray:
+    """Start: zero pose perturbations, the starting scales and fields."""
+    x = np.zeros(layout.size)
+    x[layout.camera_columns[layout.camera_valid]] = _padded_start(problem, layout)[layout.camera_valid]
+    return x
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class State:
+    """What a parameter vector means: rotation vectors and rotations (C or P, 3 / 3x3), translations
+    (metres), scales (C,) and fields (C, K)."""
+
+    camera_rotvecs: np.ndarray
+    camera_rotations: np.ndarray
+    camera_translations: np.ndarray
+    cube_rotvecs: np.ndarray
+    cube_rotations: np.ndarray
+    cube_translations: np.ndarray
+    scales: np.ndarray
+    fields: np.ndarray
+
+
+def unpack(problem: Problem, layout: Layout, x: np.ndarray) -> State:
+    """The state at ``x``; rotations are left perturbations ``exp(w) R0`` of the starting ones."""
+    padded = _padded_start(problem, layout)
+    padded[:, :POSE_PARAMS] = 0.0
+    padded[layout.camera_valid] = x[layout.camera_columns[layout.camera_valid]]
+    cube = x[layout.cube_columns]
+    return State(
+        camera_rotvecs=padded[:, :3],
+        camera_rotations=exp_so3(padded[:, :3]) @ problem.camera_poses[:, :3, :3],
+        camera_translations=problem.camera_poses[:, :3, 3] + padded[:, 3:POSE_PARAMS],
+        cube_rotvecs=cube[:, :3],
+        cube_rotations=exp_so3(cube[:, :3]) @ problem.cube_poses[:, :3, :3],
+        cube_translations=problem.cube_poses[:, :3, 3] + cube[:, 3:],
+        scales=padded[:, SCALE_ENTRY],
+        fields=padded[:, CAMERA_FIXED:],
+    )
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class _Terms:
+    """Per-point values shared by the residuals and the Jacobian."""
+
+    residuals: np.ndarray  # (N,) r, metres, corrected frame
+    factors: np.ndarray  # (N,) s * (1 + field)
+    gains: np.ndarray  # (N,) 1 + field
+    rotated: np.ndarray  # (N, 3) R_c q
+    normals: np.ndarray  # (N, 3) m = R_k n
+    offsets: np.ndarray  # (N, 3) d = R_c q + t_c - t_k
+
+
+def _terms(problem: Problem, state: State) -> _Terms:
+    cam, pos = problem.point_camera, problem.point_position
+    gains = 1.0 + np.einsum("nk,nk->n", problem.basis, state.fields[cam])
+    factors = state.scales[cam] * gains
+    rotated = np.einsum("nij,nj->ni", state.camera_rotations[cam], problem.points * factors[:, None])
+    offsets = rotated + state.camera_translations[cam] - state.cube_translations[pos]
+    normals = np.einsum("nij,nj->ni", state.cube_rotations[pos], problem.normals)
+    residuals = np.einsum("ni,ni->n", normals, offsets) - problem.half_edges
+    return _Terms(residuals, factors, gains, rotated, normals, offsets)
+
+
+def _prior_entries(problem: Problem) -> tuple[np.ndarray, np.ndarray]:
+    """Camera index and field term (F,) of each prior row."""
+    cameras = np.flatnonzero(problem.field_free)
+    return np.repeat(cameras, problem.terms), np.tile(np.arange(problem.terms), len(cameras))
+
+
+def residual_vector(problem: Problem, layout: Layout, x: np.ndarray) -> np.ndarray:
+    """Point residuals (N,) in sensor units (metres), then the field prior's rows (F,)."""
+    state = unpack(problem, layout, x)
+    terms = _terms(problem, state)
+    cameras, fields = _prior_entries(problem)
+    prior = problem.prior_weight * state.fields[cameras, fields]
+    return np.concatenate([terms.residuals / terms.factors, prior])
+
+
+def left_jacobians(rotvecs: np.ndarray) -> np.ndarray:
+    """SO(3) left Jacobians (N, 3, 3) of rotation vectors (N, 3): ``exp(w + d) ~ exp(J_l(w) d) exp(w)``."""
+    angles = np.linalg.norm(rotvecs, axis=1)[:, None, None]
+    small = angles < SMALL_ANGLE_RAD
+    safe = np.where(small, 1.0, angles)
+    x, y, z = rotvecs.T
+    zero = np.zeros_like(x)
+    k = np.stack([np.stack([zero, -z, y], -1), np.stack([z, zero, -x], -1), np.stack([-y, x, zero], -1)], -2)
+    first = np.where(small, 0.5, (1 - np.cos(safe)) / safe**2)
+    second = np.where(small, 1.0 / 6.0, (safe - np.sin(safe)) / safe**3)
+    return np.eye(3) + first * k + second * (k @ k)
+
+
+def point_blocks(problem: Problem, state: State) -> tuple[np.ndarray, np.ndarray]:
+    """Derivatives of each point residual: camera block (N, 7 + K) and cube block (N, 6).
+
+    Camera block: rotation (3), translation (3), scale, field terms; cube block: rotation (3),
+    translation (3). Entries of unknowns that are not free are computed too; the layout drops them.
+    """
+    t = _terms(problem, state)
+    cam, pos = problem.point_camera, problem.point_position
+    inverse = 1.0 / t.factors
+    d_camera = np.einsum("ni,nij->nj", np.cross(t.rotated, t.normals), left_jacobians(state.camera_rotvecs)[cam])
+    d_cube = np.einsum("ni,nij->nj", np.cross(t.normals, t.offsets), left_jacobians(state.cube_rotvecs)[pos])
+    # d rho / d s and d rho / d c_j share  w = m . R_c q - r  (rho as in the module docstring).
+    shared = np.einsum("ni,ni->n", t.normals, t.rotated) - t.residuals
+    scales = state.scales[cam]
+    camera_block = np.column_stack(
+        [
+            d_camera * inverse[:, None],
+            t.normals * inverse[:, None],
+            shared / (scales**2 * t.gains),
+            problem.basis * (shared / (scales * t.gains**2))[:, None],
+        ]
+    )
+    cube_block = np.column_stack([d_cube * inverse[:, None], -t.normals * inverse[:, None]])
+    return camera_block, cube_block
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class Preconditioner:
+    """A block-diagonal change of variables ``x = x0 + B z`` that whitens each camera and cube block.
+
+    ``camera`` (C, 7 + K, 7 + K) and ``cube`` (P, 6, 6) padded blocks (zero where not free);
+    ``matrix`` the sparse B (size, size). Within a camera the scale, the field and the pose are
+    strongly correlated (a field term over a small patch of the image looks like the scale plus a
+    tilt); whitening them keeps the inner iterations of the sparse trust-region solver few. A
+    block-diagonal B keeps the Jacobian's sparsity pattern.
+    """
+
+    camera: np.ndarray
+    cube: np.ndarray
+    matrix: csr_matrix
+
+
+def identity_preconditioner(problem: Problem, layout: Layout) -> Preconditioner:
+    """No change of variables: Jacobians with respect to ``x`` itself."""
+    width = layout.camera_columns.shape[1]
+    valid = layout.camera_valid
+    camera = np.eye(width)[None] * (valid[:, :, None] & valid[:, None, :])
+    cube = np.broadcast_to(np.eye(POSE_PARAMS), (len(problem.positions), POSE_PARAMS, POSE_PARAMS))
+    return Preconditioner(camera, cube, identity(layout.size, format="csr"))
+
+
+def _whitening(gram: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """``L^-T`` on the valid entries of ``gram = L L^T`` (zero elsewhere), so that ``B^T gram B = I``."""
+    block = np.zeros_like(gram)
+    sub = gram[np.ix_(valid, valid)]
+    sub = sub + np.eye(len(sub)) * max(float(np.trace(sub)), 1.0) * GRAM_REGULARISATION
+    block[np.ix_(valid, valid)] = np.linalg.inv(np.linalg.cholesky(sub)).T
+    return block
+
+
+def _block_matrix(blocks: Sequence[tuple[np.ndarray, np.ndarray]], size: int) -> csr_matrix:
+    """Sparse (size, size) matrix from (columns, square block) pairs on the diagonal."""
+    rows = [np.repeat(columns, len(columns)) for columns, _ in blocks]
+    cols = [np.tile(columns, len(columns)) for columns, _ in blocks]
+    data = [block.ravel() for _, block in blocks]
+    return coo_matrix((np.concatenate(data), (np.concatenate(rows), np.concatenate(cols))), shape=(size, size)).tocsr()
+
+
+def make_preconditioner(problem: Problem, layout: Layout, x: np.ndarray) -> Preconditioner:
+    """Whitening blocks from the Jacobian at ``x`` (see :class:`Preconditioner`)."""
+    camera_block, cube_block = point_blocks(problem, unpack(problem, layout, x))
+    valid = layout.camera_valid
+    width = valid.shape[1]
+    camera = np.zeros((len(problem.serials), width, width))
+    point_camera, point_position = problem.point_camera, problem.point_position
+    for c in range(len(problem.serials)):
+        rows = camera_block[point_camera == c]
+        gram = rows.T @ rows
+        gram[CAMERA_FIXED:, CAMERA_FIXED:] += problem.prior_weight**2 * np.eye(problem.terms)
+        camera[c] = _whitening(gram, valid[c])
+    cube = np.zeros((len(problem.positions), POSE_PARAMS, POSE_PARAMS))
+    for k in range(len(problem.positions)):
+        rows = cube_block[point_position == k]
+        cube[k] = _whitening(rows.T @ rows, np.ones(POSE_PARAMS, dtype=bool))
+    blocks = [(layout.camera_columns[c][valid[c]], camera[c][np.ix_(valid[c], valid[c])]) for c in range(len(camera))]
+    blocks += [(layout.cube_columns[k], cube[k]) for k in range(len(cube))]
+    return Preconditioner(camera, cube, _block_matrix(blocks, layout.size))
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class Sparsity:
+    """The Jacobian's fixed CSR structure.
+
+    Point rows: ``columns`` (N, 7 + K + 6) (camera block, then cube block), ``mask`` where free.
+    Prior rows (``prior_cameras``, ``prior_terms`` (F,)) span their camera's whole block, because
+    the preconditioner mixes a camera's entries. ``camera_rows`` / ``position_rows``: the point
+    rows of each camera / position.
+    """
+
+    columns: np.ndarray
+    mask: np.ndarray
+    indptr: np.ndarray
+    indices: np.ndarray
+    prior_cameras: np.ndarray
+    prior_terms: np.ndarray
+    camera_rows: tuple[np.ndarray, ...]
+    position_rows: tuple[np.ndarray, ...]
+
+
+def make_sparsity(problem: Problem, layout: Layout) -> Sparsity:
+    """The CSR structure shared by every Jacobian of this problem (with or without preconditioner)."""
+    columns = np.column_stack(
+        [layout.camera_columns[problem.point_camera], layout.cube_columns[problem.point_position]]
+    )
+    mask = columns >= 0
+    prior_cameras, prior_terms = _prior_entries(problem)
+    prior_columns = [layout.camera_columns[c][layout.camera_valid[c]] for c in prior_cameras]
+    counts = np.concatenate([mask.sum(axis=1), [len(c) for c in prior_columns]]).astype(np.int64)
+    indptr = np.concatenate([[0], np.cumsum(counts)])
+    indices = np.concatenate([columns[mask], *prior_columns]).astype(np.int64)
+    camera_rows = tuple(np.flatnonzero(problem.point_camera == c) for c in range(len(problem.serials)))
+    position_rows = tuple(np.flatnonzero(problem.point_position == k) for k in range(len(problem.positions)))
+    return Sparsity(columns, mask, indptr, indices, prior_cameras, prior_terms, camera_rows, position_rows)
+
+
+def jacobian_matrix(
+    problem: Problem,
+    layout: Layout,
+    sparsity: Sparsity,
+    x: np.ndarray,
+    preconditioner: Preconditioner | None = None,
+) -> csr_matrix:
+    """The analytic Jacobian of :func:`residual_vector` at ``x``, sparse (N + F, size).
+
+    With a ``preconditioner`` it is the Jacobian with respect to ``z``, where ``x = x0 + B z``.
+    """
+    precondition = preconditioner or identity_preconditioner(problem, layout)
+    camera_block, cube_block = point_blocks(problem, unpack(problem, layout, x))
+    if preconditioner is not None:
+        # Row groups rather than a per-row gather: (N, 7 + K, 7 + K) copies would dominate the cost.
+        for c, rows in enumerate(sparsity.camera_rows):
+            camera_block[rows] = camera_block[rows] @ precondition.camera[c]
+        for k, rows in enumerate(sparsity.position_rows):
+            cube_block[rows] = cube_block[rows] @ precondition.cube[k]
+    point_data = np.column_stack([camera_block, cube_block])[sparsity.mask]
+    valid = layout.camera_valid
+    prior_data = [
+        problem.prior_weight * precondition.camera[c, CAMERA_FIXED + j][valid[c]]
+        for c, j in zip(sparsity.prior_cameras, sparsity.prior_terms, strict=True)
+    ]
+    data = np.concatenate([point_data, *prior_data])
+    return csr_matrix((data, sparsity.indices, sparsity.indptr), shape=(len(sparsity.indptr) - 1, layout.size))
+
+
+def sparsity_pattern(layout: Layout, sparsity: Sparsity) -> csr_matrix:
+    """The Jacobian's non-zero pattern, for finite differences with ``jac_sparsity``."""
+    shape = (len(sparsity.indptr) - 1, layout.size)
+    return csr_matrix((np.ones(len(sparsity.indices)), sparsity.indices, sparsity.indptr), shape=shape)
+
+
+def _subsample(points: np.ndarray, limit: int, rng: np.random.Generator) -> np.ndarray:
+    if len(points) <= limit:
+        return points
+    return points[np.sort(rng.choice(len(points), limit, replace=False))]
+
+
+def build_problem(
+    observations: Sequence[CubeObservation],
+    cameras: Mapping[str, CameraState],
+    cube_poses: Mapping[str, np.ndarray],
+    symmetries: Mapping[tuple[str, str], int],
+    reference: str,
+    params: RefinementParams,
+    intrinsics: Mapping[str, Intrinsics] | None = None,
+    field_cameras: frozenset[str] | None = None,
+) -> Problem:
+    """The problem over the ``observations`` of cameras in ``cameras`` at positions in ``cube_poses``.
+
+    ``cameras`` and ``cube_poses`` (4, 4 ``T_reference_from_cube`` in the common labelling) are the
+    starting values; ``symmetries`` maps ``(serial, position)`` to its index (see
+    ``ResolvedSymmetry``); observations without one are left out. ``field_cameras``: whose field may
+    be free (default: all), subject to ``params`` and to having ``intrinsics`` (serial -> depth
+    intrinsics).
+    """
+    intrinsics = intrinsics or {}
+    if reference not in cameras:
+        raise CalibrationError(f"the reference camera {reference} has no starting pose")
+    used = [
+        o
+        for o in observations
+        if o.serial in cameras and o.position in cube_poses and (o.serial, o.position) in symmetries
+    ]
+    serials = (reference, *sorted({o.serial for o in used} - {reference}))
+    positions = tuple(sorted({o.position for o in used}))
+    camera_index = {serial: i for i, serial in enumerate(serials)}
+    position_index = {position: i for i, position in enumerate(positions)}
+    terms = len(field_terms(params.field_order))
+    rng = np.random.default_rng(params.seed)
+    points, normals, half_edges, owner, basis = [], [], [], [], []
+    for index, observation in enumerate(used):
+        rotation = cube_rotations()[symmetries[(observation.serial, observation.position)]]
+        camera_intrinsics = intrinsics.get(observation.serial)
+        for face_index, face in enumerate(observation.faces):
+            sample = _subsample(face.points, params.max_points_per_face, rng)
+            points.append(sample)
+            # Face +k of the observation's labelling has normal S^T e_k = S[k] in the common labelling.
+            normals.append(np.broadcast_to(rotation[face_index], sample.shape))
+            half_edges.append(np.full(len(sample), observation.edge_m / 2))
+            owner.append(np.full(len(sample), index))
+            basis.append(
+                np.zeros((len(sample), terms))
+                if camera_intrinsics is None
+                else field_basis(normalised_pixels(camera_intrinsics, sample), params.field_order)
+            )
+    counts = {serial: sum(o.serial == serial for o in used) for serial in serials}
+    free = np.array(
+        [
+            params.depth_self_calibration
+            and serial in intrinsics
+            and counts[serial] >= params.min_field_observations
+            and (field_cameras is None or serial in field_cameras)
+            for serial in serials
+        ],
+        dtype=bool,
+    )
+    fields = np.zeros((len(serials), terms))
+    for i, serial in enumerate(serials):
+        correction = cameras[serial].correction
+        if free[i] and len(correction.coeffs) == terms:
+            fields[i] = correction.coeffs
+    sizes = tuple((intrinsics[s].width, intrinsics[s].height) if s in intrinsics else (0, 0) for s in serials)
+    return Problem(
+        serials=serials,
+        image_sizes=sizes,
+        positions=positions,
+        observations=tuple(used),
+        obs_camera=np.array([camera_index[o.serial] for o in used], dtype=np.int64),
+        obs_position=np.array([position_index[o.position] for o in used], dtype=np.int64),
+        points=np.concatenate(points) if used else np.empty((0, 3)),
+        normals=np.concatenate(normals) if used else np.empty((0, 3)),
+        half_edges=np.concatenate(half_edges) if used else np.empty(0),
+        owner=np.concatenate(owner).astype(np.int64) if used else np.empty(0, dtype=np.int64),
+        basis=np.concatenate(basis) if used else np.empty((0, terms)),
+        field_free=free,
+        camera_poses=np.array([cameras[s].T_reference_from_camera for s in serials]),
+        cube_poses=np.array([cube_poses[p] for p in positions]) if positions else np.empty((0, 4, 4)),
+        scales=np.array([cameras[s].correction.scale for s in serials]),
+        fields=fields,
+        prior_weight=params.point_sigma_m / params.field_prior_rms,
+        field_order=params.field_order,
+    )
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class Solution:
+    """A solved problem: scipy's ``optimum`` (in the preconditioned variables ``z``), the ``state``
+    at ``x = x0 + B z`` and the same as :class:`CameraState` per serial and cube pose per position."""
+
+    problem: Problem
+    layout: Layout
+    preconditioner: Preconditioner
+    x: np.ndarray
+    state: State
+    optimum: OptimizeResult
+    cameras: dict[str, CameraState]
+    cube_poses: dict[str, np.ndarray]
+
+    def observation_rms_m(self) -> np.ndarray:
+        """RMS point residual (O,) of every used observation, sensor units (metres)."""
+        residuals = self.optimum.fun[: len(self.problem.points)]
+        count = len(self.problem.observations)
+        sums = np.bincount(self.problem.owner, residuals**2, minlength=count)
+        return np.sqrt(sums / np.maximum(np.bincount(self.problem.owner, minlength=count), 1))
+
+    def uncertainty(self) -> dict[str, PoseUncertainty]:
+        """1-sigma pose uncertainty per camera from the Jacobian at the solution (see ``uncertainty``)."""
+        columns = {
+            serial: self.layout.camera_columns[i, :POSE_PARAMS]
+            for i, serial in enumerate(self.problem.serials)
+            if i > 0
+        }
+        return pose_uncertainty(self.optimum.jac, self.preconditioner.matrix, self.optimum.cost, columns)
+
+
+def solve(problem: Problem, params: RefinementParams, jacobian: str = "analytic") -> Solution:
+    """Solve one problem with scipy's trust-region reflective least squares and a sparse Jacobian.
+
+    ``jacobian``: ``"analytic"`` (default) or ``"2-point"`` (finite differences on the same
+    ``jac_sparsity`` pattern; slower, for checking the analytic one). Both run in the whitened
+    variables of :func:`make_preconditioner`.
+    """
+    layout = make_layout(problem)
+    sparsity = make_sparsity(problem, layout)
+    x0 = initial_vector(problem, layout)
+    preconditioner = make_preconditioner(problem, layout, x0)
+    matrix = preconditioner.matrix
+
+    def residuals(z: np.ndarray) -> np.ndarray:
+        return residual_vector(problem, layout, x0 + matrix @ z)
+
+    def analytic(z: np.ndarray) -> csr_matrix:
+        return jacobian_matrix(problem, layout, sparsity, x0 + matrix @ z, preconditioner)
+
+    options: dict[str, object] = {
+        "method": "trf",
+        "x_scale": "jac",
+        "loss": params.robust_loss,
+        "f_scale": params.robust_scale_m,
+        "max_nfev": params.max_evaluations,
+        "ftol": SOLVER_TOLERANCE,
+        "xtol": SOLVER_TOLERANCE,
+        "gtol": SOLVER_TOLERANCE,
+        "tr_solver": "lsmr",
+        "tr_options": {"atol": LSMR_TOLERANCE, "btol": LSMR_TOLERANCE},
+    }
+    if jacobian == "analytic":
+        optimum = least_squares(residuals, np.zeros(layout.size), jac=analytic, **options)
+    elif jacobian == "2-point":
+        pattern = sparsity_pattern(layout, sparsity)
+        optimum = least_squares(residuals, np.zeros(layout.size), jac="2-point", jac_sparsity=pattern, **options)
+    else:
+        raise CalibrationError(f"solve: jacobian must be 'analytic' or '2-point', got {jacobian!r}")
+    x = x0 + matrix @ optimum.x
+    state = unpack(problem, layout, x)
+    return Solution(
+        problem, layout, preconditioner, x, state, optimum, _camera_states(problem, state), _cube_states(problem, state)
+    )
+
+
+def _camera_states(problem: Problem, state: State) -> dict[str, CameraState]:
+    cameras = {}
+    for i, serial in enumerate(problem.serials):
+        width, height = problem.image_sizes[i]
+        coeffs = tuple(float(c) for c in state.fields[i]) if problem.field_free[i] else ()
+        correction = DepthCorrection(float(state.scales[i]), coeffs, problem.field_order, width, height)
+        cameras[serial] = CameraState(
+            make_transform(state.camera_rotations[i], state.camera_translations[i]), correction
+        )
+    return cameras
+
+
+def _cube_states(problem: Problem, state: State) -> dict[str, np.ndarray]:
+    return {
+        position: make_transform(state.cube_rotations[k], state.cube_translations[k])
+        for k, position in enumerate(problem.positions)
+    }
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class GlobalFit:
+    """One robust global fit: the final ``solution`` and the observations dropped as ``outliers``
+    with their RMS residual in metres after the first solve."""
+
+    solution: Solution
+    outliers: tuple[tuple[CubeObservation, float], ...]
+
+    @property
+    def inliers(self) -> tuple[CubeObservation, ...]:
+        """The observations the final solve used."""
+        return self.solution.problem.observations
+
+
+def fit_global(
+    observations: Sequence[CubeObservation],
+    cameras: Mapping[str, CameraState],
+    cube_poses: Mapping[str, np.ndarray],
+    symmetries: Mapping[tuple[str, str], int],
+    reference: str,
+    params: RefinementParams,
+    intrinsics: Mapping[str, Intrinsics] | None = None,
+    field_cameras: frozenset[str] | None = None,
+    reject_outliers: bool = True,
+) -> GlobalFit:
+    """Solve, drop observations far off (see ``RefinementParams``), and solve once more from there."""
+    problem = build_problem(observations, cameras, cube_poses, symmetries, reference, params, intrinsics, field_cameras)
+    solution = solve(problem, params)
+    if not reject_outliers or not problem.observations:
+        return GlobalFit(solution, ())
+    rms = solution.observation_rms_m()
+    limit = max(params.outlier_factor * float(np.median(rms)), params.outlier_floor_m)
+    bad = rms > limit
+    if not bad.any():
+        return GlobalFit(solution, ())
+    kept = [o for o, drop in zip(problem.observations, bad, strict=True) if not drop]
+    outliers = tuple((o, float(r)) for o, r, drop in zip(problem.observations, rms, bad, strict=True) if drop)
+    # Warm start from the first solve: poses, scales and fields are already close.
+    problem = build_problem(
+        kept, solution.cameras, solution.cube_poses, symmetries, reference, params, intrinsics, field_cameras
+    )
+    return GlobalFit(solve(problem, params), outliers)
+
+
+def _fold_solver(
+    fit: GlobalFit,
+    symmetries: Mapping[tuple[str, str], int],
+    reference: str,
+    params: RefinementParams,
+    intrinsics: Mapping[str, Intrinsics] | None,
+    field_cameras: frozenset[str] | None,
+) -> Callable[[Sequence[CubeObservation]], FoldModel]:
+    """Re-solve a fit on a subset of its inliers (warm start, no second outlier pass)."""
+    solution = fit.solution
+
+    def solve_subset(subset: Sequence[CubeObservation]) -> FoldModel:
+        problem = build_problem(
+            subset, solution.cameras, solution.cube_poses, symmetries, reference, params, intrinsics, field_cameras
+        )
+        solved = solve(problem, params)
+        return FoldModel(
+            {s: c.T_reference_from_camera for s, c in solved.cameras.items()},
+            {s: c.correction for s, c in solved.cameras.items()},
+        )
+
+    return solve_subset
+
+
+def _holdout(
+    fit: GlobalFit,
+    symmetries: Mapping[tuple[str, str], int],
+    reference: str,
+    params: RefinementParams,
+    intrinsics: Mapping[str, Intrinsics] | None,
+    field_cameras: frozenset[str] | None = None,
+) -> dict[str, HeldOutError]:
+    folds = holdout_folds(fit.solution.problem.positions, params.holdout_folds)
+    fold_params = replace(params, max_points_per_face=params.holdout_points_per_face)
+    solver = _fold_solver(fit, symmetries, reference, fold_params, intrinsics, field_cameras)
+    return holdout_check(fit.inliers, symmetries, folds, solver, intrinsics)
+
+
+def _field_choice(
+    rigid: Mapping[str, HeldOutError],
+    with_field: Mapping[str, HeldOutError],
+    candidates: Sequence[str],
+    tolerance_mm: float,
+) -> frozenset[str]:
+    """Cameras whose held-out error (``HeldOutError.combined_mm``) is lower with their field than
+    without, within ``tolerance_mm``; no held-out evidence keeps the simpler model."""
+    keep = set()
+    for serial in candidates:
+        field_error, rigid_error = with_field.get(serial), rigid.get(serial)
+        if field_error is None or rigid_error is None or field_error.count == 0 or rigid_error.count == 0:
+            continue
+        if field_error.combined_mm <= rigid_error.combined_mm + tolerance_mm:
+            keep.add(serial)
+    return frozenset(keep)
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class GlobalRefinement:
+    """What :func:`refine_global_details` did: the chosen ``fit``, the cameras whose field was kept,
+    held-out errors per camera of the rigid-and-scale model, of the model with every eligible field,
+    and of the chosen one; ``timings_s``: seconds in "global_refinement" and "holdout" (empty
+    without a clock)."""
+
+    fit: GlobalFit
+    field_cameras: frozenset[str]
+    heldout_rigid: dict[str, HeldOutError]
+    heldout_field: dict[str, HeldOutError]
+    heldout: dict[str, HeldOutError]
+    timings_s: dict[str, float] = field(default_factory=dict)
+
+
+class _Timer:
+    """Seconds per stage from an injected clock (the calibration core reads no clocks itself)."""
+
+    def __init__(self, clock: Callable[[], float] | None) -> None:
+        self._clock = clock
+        self._last = clock() if clock else 0.0
+        self.timings_s: dict[str, float] = {}
+
+    def lap(self, stage: str) -> None:
+        if self._clock is not None:
+            now = self._clock()
+            self.timings_s[stage] = self.timings_s.get(stage, 0.0) + now - self._last
+            self._last = now
+
+
+def can_refine(initial: CalibrationResult) -> bool:
+    """True when the graph solution placed the reference camera, which the global solve holds fixed."""
+    return any(camera.serial == initial.reference_camera for camera in initial.cameras)
+
+
+def refine_global_details(
+    observations: Sequence[CubeObservation],
+    initial: CalibrationResult,
+    params: RefinementParams = RefinementParams(),  # frozen, so one shared default is safe
+    intrinsics: Mapping[str, Intrinsics] | None = None,
+    clock: Callable[[], float] | None = None,
+) -> GlobalRefinement:
+    """The global solve with model selection on held-out positions (see the module docstring).
+
+    Raises ``CalibrationError`` when ``initial`` did not place the reference camera (see
+    :func:`can_refine`). ``clock`` (seconds, e.g. ``time.perf_counter``) turns on stage timings.
+    """
+    if not can_refine(initial):
+        raise CalibrationError(f"the graph solution did not place the reference camera {initial.reference_camera}")
+    timer = _Timer(clock)
+    cameras = {c.serial: CameraState(c.T_reference_from_camera, DepthCorrection(1.0)) for c in initial.cameras}
+    cube_poses = {pose.position: pose.T_reference_from_cube for pose in initial.cube_poses}
+    symmetries = {(s.serial, s.position): s.index for s in initial.symmetries}
+    reference = initial.reference_camera
+    known_outliers = {(o.serial, o.position) for o in initial.outliers}
+    usable = [o for o in observations if (o.serial, o.position) not in known_outliers]
+    rigid_params = replace(params, depth_self_calibration=False)
+    rigid = fit_global(usable, cameras, cube_poses, symmetries, reference, rigid_params, intrinsics)
+    timer.lap("global_refinement")
+    folds = params.holdout_folds
+    heldout_rigid = _holdout(rigid, symmetries, reference, rigid_params, intrinsics) if folds else {}
+    timer.lap("holdout")
+    if not params.depth_self_calibration:
+        return GlobalRefinement(rigid, frozenset(), heldout_rigid, {}, heldout_rigid, timer.timings_s)
+    start = rigid.solution
+    with_fields = fit_global(rigid.inliers, start.cameras, start.cube_poses, symmetries, reference, params, intrinsics)
+    with_fields = GlobalFit(with_fields.solution, rigid.outliers + with_fields.outliers)
+    timer.lap("global_refinement")
+    problem = with_fields.solution.problem
+    candidates = frozenset(s for s, free in zip(problem.serials, problem.field_free, strict=True) if free)
+    if not folds:
+        return GlobalRefinement(with_fields, candidates, {}, {}, {}, timer.timings_s)
+    heldout_field = _holdout(with_fields, symmetries, reference, params, intrinsics)
+    timer.lap("holdout")
+    chosen = _field_choice(heldout_rigid, heldout_field, sorted(candidates), params.field_tolerance_mm)
+    heldout = {s: heldout_field[s] if s in chosen else heldout_rigid[s] for s in heldout_rigid}
+    if chosen == candidates:
+        return GlobalRefinement(with_fields, chosen, heldout_rigid, heldout_field, heldout, timer.timings_s)
+    final = with_fields.solution
+    refit = fit_global(
+        with_fields.inliers, final.cameras, final.cube_poses, symmetries, reference, params, intrinsics, chosen, False
+    )
+    timer.lap("global_refinement")
+    fit = GlobalFit(refit.solution, with_fields.outliers)
+    return GlobalRefinement(fit, chosen, heldout_rigid, heldout_field, heldout, timer.timings_s)
+
+
+def refine_global(
+    observations: Sequence[CubeObservation],
+    initial: CalibrationResult,
+    rows: Sequence[Sequence[str]],
+    params: RefinementParams = RefinementParams(),  # frozen, so one shared default is safe
+    intrinsics: Mapping[str, Intrinsics] | None = None,
+) -> CalibrationResult:
+    """Calibrate with the global method, starting from the graph solution ``initial``.
+
+    ``observations``: the same cube fits ``initial`` was computed from (camera frames, metres);
+    ``rows``: serials per row, top row first; ``intrinsics``: serial -> depth intrinsics, needed for
+    the depth fields (without, a camera gets only a scale). Returns a ``CalibrationResult`` with
+    method ``"global"``: refined transforms, per-camera depth correction, 1-sigma uncertainty,
+    held-out error and verdict; Table 1 from the depth-corrected observations.
+    """
+    if not can_refine(initial):
+        return replace(initial, method=METHOD)  # nothing to refine: every camera is already uncalibrated
+    details = refine_global_details(observations, initial, params, intrinsics)
+    return assemble_result(initial, details, rows, intrinsics)
+
+
+def _residuals(serial: str, reconstructions: Sequence[PositionReconstruction]) -> tuple[float | None, float | None]:
+    """Mean face-centre distance (mm) and normal angle (deg) to the other cameras at shared positions."""
+    distances, angles = [], []
+    for reconstruction in reconstructions:
+        if serial not in reconstruction.serials or len(reconstruction.serials) < 2:
+            continue
+        i = reconstruction.serials.index(serial)
+        pair_distances, pair_angles = reconstruction.pairwise()
+        others = np.arange(len(reconstruction.serials)) != i
+        distances.append(pair_distances[i, others].mean())
+        angles.append(pair_angles[i, others].mean())
+    if not distances:
+        return None, None
+    return float(np.mean(distances) * M_TO_MM), float(np.degrees(np.mean(angles)))
+
+
+def assemble_result(
+    initial: CalibrationResult,
+    details: GlobalRefinement,
+    rows: Sequence[Sequence[str]],
+    intrinsics: Mapping[str, Intrinsics] | None = None,
+) -> CalibrationResult:
+    """The ``CalibrationResult`` of a global refinement (see :func:`refine_global`)."""
+    solution = details.fit.solution
+    symmetries = {(s.serial, s.position): s.index for s in initial.symmetries}
+    corrections = {serial: state.correction for serial, state in solution.cameras.items()}
+    transforms = {serial: state.T_reference_from_camera for serial, state in solution.cameras.items()}
+    corrected = correct_observations(details.fit.inliers, corrections, intrinsics)
+    order = [initial.reference_camera, *(s for row in rows for s in row if s != initial.reference_camera)]
+    reconstructions = reconstruct_positions(corrected, transforms, order)
+    uncertainty = solution.uncertainty()
+    cameras, uncalibrated = [], list(initial.uncalibrated)
+    for camera in initial.cameras:
+        if camera.serial not in solution.cameras:
+            reason = "none of its observations was left for the global solve (all were outliers)"
+            uncalibrated.append(UncalibratedCamera(camera.serial, camera.row, camera.col, reason))
+            continue
+        residual_mm, residual_deg = _residuals(camera.serial, reconstructions)
+        positions = tuple(r.position for r in reconstructions if camera.serial in r.serials and len(r.serials) > 1)
+        heldout = details.heldout.get(camera.serial)
+        pose_sigma = uncertainty.get(camera.serial, PoseUncertainty(0.0, 0.0))
+        rating, reason = verdict(camera.serial == initial.reference_camera, len(positions), pose_sigma, heldout)
+        correction = corrections[camera.serial]
+        cameras.append(
+            replace(
+                camera,
+                T_reference_from_camera=transforms[camera.serial],
+                depth_scale=camera.depth_scale,
+                residual_mm=residual_mm,
+                residual_deg=residual_deg,
+                observations=len(positions),
+                positions=positions,
+                depth_correction=correction,
+                uncertainty_deg=pose_sigma.rotation_deg,
+                uncertainty_mm=pose_sigma.translation_mm,
+                heldout_mm=heldout.heldout_mm if heldout else None,
+                heldout_deg=heldout.heldout_deg if heldout else None,
+                verdict=rating,
+                verdict_reason=reason,
+            )
+        )
+    outliers = [*initial.outliers, *(_outlier(o, rms, solution, symmetries) for o, rms in details.fit.outliers)]
+    members = {r.position: r.serials for r in reconstructions}
+    return replace(
+        initial,
+        method=METHOD,
+        cameras=tuple(cameras),
+        uncalibrated=tuple(uncalibrated),
+        outliers=tuple(outliers),
+        metrics=table1_from_reconstructions(reconstructions, rows),
+        cube_poses=tuple(
+            CubePose(position, pose, members.get(position, ())) for position, pose in solution.cube_poses.items()
+        ),
+    )
+
+
+def _outlier(
+    observation: CubeObservation, rms_m: float, solution: Solution, symmetries: Mapping[tuple[str, str], int]
+) -> OutlierObservation:
+    """An observation the global solve dropped, with its cube's distance and angle to the solved cube."""
+    reason = f"{OUTLIER_PREFIX}: RMS residual {rms_m * M_TO_MM:.1f} mm, far above the other observations'"
+    camera = solution.cameras.get(observation.serial)
+    cube = solution.cube_poses.get(observation.position)
+    if camera is None or cube is None:
+        return OutlierObservation(observation.serial, observation.position, reason, float("nan"), float("nan"))
+    symmetry = np.eye(4)
+    symmetry[:3, :3] = cube_rotations()[symmetries[(observation.serial, observation.position)]]
+    own = camera.T_reference_from_camera @ observation.camera_from_cube @ symmetry
+    distance_mm = float(np.linalg.norm(own[:3, 3] - cube[:3, 3]) * M_TO_MM)
+    angle_deg = float(np.degrees(np.arccos(np.clip((np.trace(own[:3, :3].T @ cube[:3, :3]) - 1) / 2, -1.0, 1.0))))
+    return OutlierObservation(observation.serial, observation.position, reason, distance_mm, angle_deg)

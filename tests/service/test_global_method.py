@@ -1,0 +1,103 @@
+"""The global method (the default) end to end on the quick virtual booth: accuracy, document, report, CLI."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from calibration.metrics import ground_truth_errors
+from calibration.uncertainty import UNCHECKED, VERDICTS
+from cameras.recording_set import load_ground_truth
+from cameras.synth import synthesize
+from service.cli import main
+from service.extrinsics_document import document_from_result, load_extrinsics
+from service.pipeline import DEFAULT_METHOD, CalibrationRun, run_calibration
+from service.report import write_report
+
+# Quick booth (8 positions, 424x240, one frame): the paper's method ends near 0.23 deg / 5.5 mm,
+# the global method near 0.11 deg / 2.5 mm; the bounds leave room for noise, not for regressions.
+MAX_ROTATION_DEG = 0.15
+MAX_TRANSLATION_MM = 3.5
+PAPER_RATIO = 0.6  # "clearly better": at most this fraction of the paper's worst camera
+SCALE_TOLERANCE = 0.003  # the quick booth's 8 positions pin each scale to ~0.1-0.2 %
+
+
+@pytest.fixture(scope="module")
+def quick_set(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("quick") / "recordings"
+    synthesize(out, scenario="quick", seed=11)
+    return out
+
+
+@pytest.fixture(scope="module")
+def run(quick_set: Path) -> CalibrationRun:
+    return run_calibration(quick_set)
+
+
+def test_global_is_the_default_and_clearly_better_than_the_paper(quick_set: Path, run: CalibrationRun) -> None:
+    truth = load_ground_truth(quick_set)
+    assert DEFAULT_METHOD == "global" and run.method == "global" and run.initial is not None
+    errors = ground_truth_errors(run.result.transforms, truth.T_reference_from_camera, run.result.reference_camera)
+    paper = ground_truth_errors(run.initial.transforms, truth.T_reference_from_camera, run.initial.reference_camera)
+
+    assert len(run.result.cameras) == 12 and not errors.missing
+    assert errors.max_rotation_deg <= MAX_ROTATION_DEG, errors
+    assert errors.max_translation_mm <= MAX_TRANSLATION_MM, errors
+    assert errors.max_rotation_deg <= PAPER_RATIO * paper.max_rotation_deg, (errors, paper)
+    assert errors.max_translation_mm <= PAPER_RATIO * paper.max_translation_mm, (errors, paper)
+    assert run.result.metrics.total.position_error_mm < run.initial.metrics.total.position_error_mm
+    assert {"read_and_features", "graph_calibration", "global_refinement", "holdout"} <= set(run.stage_times_s)
+
+
+def test_document_carries_depth_correction_uncertainty_and_verdicts(
+    quick_set: Path, run: CalibrationRun, tmp_path: Path
+) -> None:
+    path = tmp_path / "extrinsics.json"
+    path.write_text(json.dumps(document_from_result(run.result, {"session": "quick"}).model_dump(mode="json")))
+    document = load_extrinsics(path)
+    truth = json.loads((quick_set / "ground_truth.json").read_text())["depth_scale_true"]
+
+    assert document.method == "global"
+    for camera in document.cameras:
+        assert abs(camera.depth_scale / truth[camera.serial] - 1) < SCALE_TOLERANCE, camera.serial
+        correction = camera.depth_correction
+        assert correction is not None and correction["model"] in ("cosine", "scale")
+        assert correction["scale"] == pytest.approx(camera.depth_scale)  # booth.toml sets no factor here
+        assert len(correction["coeffs"]) == len(correction["terms"])
+        assert camera.verdict in VERDICTS and camera.verdict_reason
+        assert camera.heldout_mm is not None and camera.heldout_deg is not None
+        assert camera.uncertainty_deg is not None and camera.uncertainty_mm is not None
+        if camera.serial != document.reference_camera:
+            assert camera.uncertainty_deg > 0 and camera.uncertainty_mm > 0
+
+
+def test_report_shows_scale_field_uncertainty_verdict_and_heldout(
+    quick_set: Path, run: CalibrationRun, tmp_path: Path
+) -> None:
+    report = write_report(run, tmp_path / "report", load_ground_truth(quick_set)).read_text()
+    for text in (
+        "field RMS %",
+        "1-sigma deg",
+        "held-out mm",
+        "verdict",
+        "## Verdicts (held-out positions)",
+        "The paper's graph solution it started from",
+        "| global_refinement |",
+        "| holdout |",
+    ):
+        assert text in report, text
+
+
+def test_cli_switches_method_and_depth_self_calibration(quick_set: Path, tmp_path: Path) -> None:
+    rigid, paper = tmp_path / "rigid.json", tmp_path / "paper.json"
+    assert main(["calibrate", str(quick_set), "--out", str(rigid), "--no-depth-self-calibration"]) == 0
+    assert main(["calibrate", str(quick_set), "--out", str(paper), "--method", "paper"]) == 0
+
+    rigid_document, paper_document = load_extrinsics(rigid), load_extrinsics(paper)
+    assert rigid_document.method == "global" and paper_document.method == "paper"
+    assert all(
+        c.depth_correction is not None and c.depth_correction["model"] == "scale" for c in rigid_document.cameras
+    )
+    assert all(c.depth_correction is None and c.verdict == UNCHECKED for c in paper_document.cameras)
