@@ -24,6 +24,21 @@ class WorkerCrashedError(RuntimeError):
     """The worker process running a task died (twice) instead of returning."""
 
 
+def _collect(futures: dict[Future[Any], int], results: dict[int, Any], crashed: list[int], total: int,
+             progress: Callable[[int, int], None] | None) -> None:
+    for future in as_completed(futures):
+        index = futures[future]
+        try:
+            results[index] = future.result()
+        except BrokenProcessPool:
+            crashed.append(index)
+            continue
+        except Exception as error:  # a failed task is data, the batch goes on
+            results[index] = error
+        if progress is not None:
+            progress(len(results), total)
+
+
 def map_isolated(
     function: Callable[..., Result],
     tasks: Sequence[tuple[Any, ...]],
@@ -46,17 +61,12 @@ def map_isolated(
         crashed: list[int] = []
         with ProcessPoolExecutor(max_workers=max(1, workers), mp_context=context) as pool:
             futures: dict[Future[Result], int] = {pool.submit(function, *tasks[i]): i for i in pending}
-            for future in as_completed(futures):
-                index = futures[future]
-                try:
-                    results[index] = future.result()
-                except BrokenProcessPool:
-                    crashed.append(index)
-                    continue
-                except Exception as error:
-                    results[index] = error
-                if progress is not None:
-                    progress(len(results), len(tasks))
+            try:
+                _collect(futures, results, crashed, len(tasks), progress)
+            except BaseException:
+                # a cancelled job or an interrupt must not wait for every queued task to run
+                pool.shutdown(wait=False, cancel_futures=True)
+                raise
         pending = sorted(crashed)
     for index in pending:
         results[index] = WorkerCrashedError(f"the worker process crashed twice running task {tasks[index]!r}")

@@ -6,10 +6,14 @@ import argparse
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from calibration.errors import CalibrationError
 from cameras.errors import CameraError
 from service.progress import ProgressBar
+
+if TYPE_CHECKING:
+    from service.settings import Settings
 
 EXIT_OK = 0
 EXIT_FAILURE = 1
@@ -191,6 +195,120 @@ def _add_tune(commands: argparse._SubParsersAction) -> None:
     parser.set_defaults(handler=_tune)
 
 
+def _service_command(run: Callable[[argparse.Namespace], int]) -> Callable[[argparse.Namespace], int]:
+    """Report the service layer's errors (settings, store, auth) in one line, like the camera errors."""
+
+    def handler(args: argparse.Namespace) -> int:
+        from service.store import ServiceError  # noqa: PLC0415 - keep `booth --help` fast
+
+        try:
+            return run(args)
+        except ServiceError as error:
+            print(f"booth {args.command}: error: {error}", file=sys.stderr)
+            return EXIT_FAILURE
+
+    return handler
+
+
+def _service_settings(args: argparse.Namespace) -> Settings:
+    from service.settings import load_settings  # noqa: PLC0415
+
+    return load_settings(
+        data_dir=Path(args.data) if getattr(args, "data", None) else None,
+        playback_dir=Path(args.playback) if getattr(args, "playback", None) else None,
+        host=getattr(args, "host", None),
+        port=getattr(args, "port", None),
+    )
+
+
+def _serve(args: argparse.Namespace) -> int:
+    from service.app import serve_command  # noqa: PLC0415
+
+    return serve_command(_service_settings(args))
+
+
+def _add_serve(commands: argparse._SubParsersAction) -> None:
+    parser = commands.add_parser(
+        "serve",
+        help="run the capture-and-calibrate service (REST API, worker, nightly scheduler)",
+        description="Serve the booth: live cameras from booth.toml, or a recording set with --playback. "
+        "Settings also come from BOOTH_* environment variables and the TOML file named by BOOTH_SETTINGS_FILE.",
+    )
+    parser.add_argument("--playback", metavar="DIR", help="serve this recording set as the booth")
+    parser.add_argument("--data", metavar="DIR", help="data folder: database, sessions, versions (default: booth-data)")
+    parser.add_argument("--host", metavar="H", help="address to listen on (default: 127.0.0.1)")
+    parser.add_argument("--port", metavar="N", type=int, help="port to listen on (default: 8000)")
+    parser.set_defaults(handler=_service_command(_serve))
+
+
+def _token_create(args: argparse.Namespace) -> int:
+    from service.auth import create_token  # noqa: PLC0415
+    from service.store import Role, open_store  # noqa: PLC0415
+
+    settings = _service_settings(args)
+    store = open_store(settings.database_path)
+    try:
+        token_id, token = create_token(store, Role(args.role), args.name)
+    finally:
+        store.close()
+    print(f"created {args.role} token {token_id} in {settings.database_path}; only its hash is stored, "
+          "so copy it now:")
+    print(token)
+    return EXIT_OK
+
+
+def _add_token(commands: argparse._SubParsersAction) -> None:
+    parser = commands.add_parser("token", help="manage API tokens", description="Manage the service's API tokens.")
+    actions = parser.add_subparsers(dest="action", required=True, metavar="ACTION")
+    create = actions.add_parser(
+        "create",
+        help="create a token and print it once (its last line); only its hash is stored",
+        description="reader: GET extrinsics and reports; operator: cameras, sessions, captures, calibrate, "
+        "jobs, activate, events, nightly; admin: everything, and tokens.",
+    )
+    create.add_argument("--role", required=True, choices=["reader", "operator", "admin"])
+    create.add_argument("--data", metavar="DIR", help="data folder (default: booth-data)")
+    create.add_argument("--name", default="", help="a note saying whose token it is")
+    create.set_defaults(handler=_service_command(_token_create))
+
+
+def _recalibrate(args: argparse.Namespace) -> int:
+    from service.app import recalibrate_command  # noqa: PLC0415
+
+    return recalibrate_command(_service_settings(args))
+
+
+def _add_recalibrate(commands: argparse._SubParsersAction) -> None:
+    parser = commands.add_parser(
+        "recalibrate",
+        help="the nightly re-check now: capture the parked cube, measure drift, recalibrate if needed",
+        description="Capture the parked cube, measure each camera's drift against the current calibration and, "
+        "when a camera drifted beyond the threshold, recalibrate with the last full session; publish only when "
+        "the quality gate passes. Runs at most once per scheduled night (for a systemd timer); do not run it "
+        "while `booth serve` holds the same cameras.",
+    )
+    parser.add_argument("--playback", metavar="DIR", help="use this recording set as the booth")
+    parser.add_argument("--data", metavar="DIR", help="data folder (default: booth-data)")
+    parser.set_defaults(handler=_service_command(_recalibrate))
+
+
+def _demo(args: argparse.Namespace) -> int:
+    from service.app import demo_command  # noqa: PLC0415
+
+    return demo_command(Path(args.data))
+
+
+def _add_demo(commands: argparse._SubParsersAction) -> None:
+    parser = commands.add_parser(
+        "demo",
+        help="serve a virtual booth (rendered once) as a playback booth, in demo mode",
+        description="Render the standard virtual booth into DIR/recordings if it is not there, then serve it as "
+        "a playback booth with its database under DIR; prints the URL and a demo operator token.",
+    )
+    parser.add_argument("--data", metavar="DIR", default="demo-data", help="demo data folder (default: demo-data)")
+    parser.set_defaults(handler=_service_command(_demo))
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The ``booth`` argument parser with all sub-commands."""
     parser = argparse.ArgumentParser(prog="booth", description="Calibrate a multi-camera RealSense booth.")
@@ -201,6 +319,10 @@ def build_parser() -> argparse.ArgumentParser:
     _add_export(commands)
     _add_compare(commands)
     _add_tune(commands)
+    _add_serve(commands)
+    _add_token(commands)
+    _add_recalibrate(commands)
+    _add_demo(commands)
     return parser
 
 

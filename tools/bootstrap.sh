@@ -9,7 +9,7 @@ set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 VENV="${BOOTH_VENV:-$ROOT/.venv}"
 DEMO_DIR="${BOOTH_DEMO_DIR:-$ROOT/demo-data}"
-APT_PACKAGES=(libusb-1.0-0)   # pyrealsense2 loads the system libusb-1.0 at import
+APT_PACKAGES=(libusb-1.0-0 chromium)   # pyrealsense2 loads the system libusb-1.0 at import; browser tests drive chromium
 
 say() { printf '\033[1m==> %s\033[0m\n' "$*" >&2; }
 
@@ -67,12 +67,8 @@ install_python_packages() {
 }
 
 run_demo() {
-  local recordings="$DEMO_DIR/recordings"
-  if [ ! -f "$recordings/booth.toml" ]; then
-    say "rendering the virtual booth (scenario standard) into $recordings"
-    "$VENV/bin/booth" synth "$recordings" --scenario standard --seed 1
-  fi
-  say "the virtual booth's recordings are in $recordings (booth.toml, ground_truth.json, one folder per cube position)"
+  say "starting the demo: the standard virtual booth's recordings served as a booth (first run renders them)"
+  exec "$VENV/bin/booth" demo --data "$DEMO_DIR"
 }
 
 run_tests() {

@@ -1,0 +1,18 @@
+"""``GET /api/booth``: the booth's layout and the heights it can serve."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter
+
+from service.app import booth_heights
+from service.deps import ContextDep, ReaderDep
+from service.schemas import BoothOut
+
+router = APIRouter(prefix="/api", tags=["booth"])
+
+
+@router.get("/booth")
+def booth(_: ReaderDep, context: ContextDep) -> BoothOut:
+    layout = context.backend.booth
+    return BoothOut(backend=context.backend.name, reference=layout.reference, rows=[list(row) for row in layout.rows],
+                    cube_edge_m=layout.cube_edge_m, heights=booth_heights(context.backend.inner))

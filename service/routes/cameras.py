@@ -1,0 +1,39 @@
+"""Cameras: the list with status, and a private, uncached preview per camera."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter, Response
+
+from service.deps import ContextDep, DeskDep, OperatorDep
+from service.schemas import CameraOut, Page
+
+router = APIRouter(prefix="/api/cameras", tags=["cameras"])
+NO_STORE = {"Cache-Control": "no-store", "Pragma": "no-cache"}  # previews are private: never cached
+
+
+@router.get("")
+def list_cameras(_: OperatorDep, context: ContextDep) -> Page[CameraOut]:
+    booth = context.backend.booth
+    cameras = []
+    for serial, health in context.backend.health().items():
+        row, col = booth.position_of(serial) if serial in booth.serials else (None, None)
+        cameras.append(CameraOut(serial=serial, row=row, col=col, state=str(health.state), connected=health.connected,
+                                 last_frame_time_s=health.last_frame_time_s, dropped_frames=health.dropped_frames,
+                                 temperature_c=health.temperature_c, detail=health.detail))
+    return Page.of(cameras)
+
+
+PREVIEW_RESPONSES = {200: {"content": {"image/jpeg": {}},
+                           "description": "colour with the cube mask drawn; X-Three-Faces: whether 3 faces are seen"}}
+
+
+PREVIEW_RESPONSES = {200: {"content": {"image/jpeg": {}},
+                           "description": "colour with the cube mask drawn; X-Three-Faces: whether 3 faces are seen"}}
+
+
+@router.get("/{serial}/preview", response_class=Response, responses=PREVIEW_RESPONSES)
+def preview(serial: str, _: OperatorDep, desk: DeskDep) -> Response:
+    shot = desk.preview(serial)
+    headers = {**NO_STORE, "X-Cube-Seen": str(shot.cube_seen).lower(), "X-Three-Faces": str(shot.three_faces).lower(),
+               "X-Preview-Note": shot.note.encode("ascii", "replace").decode()[:200]}
+    return Response(shot.jpeg, media_type="image/jpeg", headers=headers)

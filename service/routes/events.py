@@ -1,0 +1,29 @@
+"""``GET /api/events``: Server-Sent Events for capture, job, version and nightly progress."""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+from fastapi import APIRouter, Header, Query, Request
+from fastapi.responses import StreamingResponse
+
+from service.deps import OperatorDep, StoreDep
+from service.events import event_stream, start_after
+
+router = APIRouter(prefix="/api", tags=["events"])
+
+
+@router.get("/events", response_class=StreamingResponse,
+            responses={200: {"content": {"text/event-stream": {}}, "description": "event stream"}})
+async def events(
+    request: Request,
+    _: OperatorDep,
+    store: StoreDep,
+    after: Annotated[int | None, Query(ge=0)] = None,
+    follow: bool = True,
+    last_event_id: Annotated[str | None, Header()] = None,
+) -> StreamingResponse:
+    start = start_after(store, after, last_event_id)
+    return StreamingResponse(event_stream(store, start, follow, request.is_disconnected),
+                             media_type="text/event-stream",
+                             headers={"Cache-Control": "no-store", "X-Accel-Buffering": "no"})

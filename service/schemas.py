@@ -1,0 +1,282 @@
+"""API request and response models (pydantic at the edge; the store's dataclasses stay inside).
+
+Requests are strict (unknown fields are errors); lists come in a ``{"data": [...], "count": N}``
+envelope. Conversions from the store's records live here, in one place.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Generic, Literal, TypeVar
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from service.auth import Principal
+from service.publishing import VersionDiff
+from service.store import (
+    CurrentRecord,
+    EventRecord,
+    JobRecord,
+    NightlyRunRecord,
+    PositionRecord,
+    Role,
+    SessionRecord,
+    TokenRecord,
+    VersionRecord,
+)
+
+Item = TypeVar("Item")
+MAX_HEIGHT_INDEX = 99  # positions are named h<NN>-c<K>
+MAX_NAME_LENGTH = 200
+
+
+class _Request(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+# -- requests ------------------------------------------------------------------------------------
+
+
+class SessionCreate(_Request):
+    name: str = Field("", max_length=MAX_NAME_LENGTH)
+
+
+class CaptureRequest(_Request):
+    height: int = Field(ge=1, le=MAX_HEIGHT_INDEX, description="cube height index: 1 is h01")
+
+
+class CalibrateRequest(_Request):
+    method: str | None = Field(None, description="calibration method (default: the service's setting)")
+
+
+class TokenCreate(_Request):
+    role: Role
+    name: str = Field("", max_length=MAX_NAME_LENGTH)
+
+
+# -- responses -----------------------------------------------------------------------------------
+
+
+class Health(BaseModel):
+    status: Literal["ok"] = "ok"
+    current_version: int | None
+    booth: str
+
+
+class BoothOut(BaseModel):
+    """The booth: its cameras by row (top first), the reference camera, the cube, and which cube
+    heights the booth can serve (a simulated booth's; empty for the live booth: any)."""
+
+    backend: str
+    reference: str
+    rows: list[list[str]]
+    cube_edge_m: float
+    heights: list[int]
+
+
+class Created(BaseModel):
+    id: int
+
+
+class JobCreated(BaseModel):
+    job_id: int
+
+
+class CameraCapture(BaseModel):
+    """One camera's part of a capture."""
+
+    model_config = ConfigDict(extra="allow")
+
+    serial: str
+    ok: bool
+    file: str | None = None
+    frames_kept: int = 0
+    depth_fill_rate: float = 0.0
+    cube_seen: bool | None = None
+    three_faces: bool | None = None
+    note: str = ""
+    error: str | None = None
+
+
+class CaptureOut(BaseModel):
+    position: str
+    height: int
+    source: str = ""
+    elapsed_s: float = 0.0
+    cameras: list[CameraCapture]
+
+
+class PositionOut(BaseModel):
+    name: str
+    height: int
+    capture: int
+    created_at: str
+    cameras: list[CameraCapture]
+
+    @classmethod
+    def of(cls, record: PositionRecord) -> PositionOut:
+        return cls(name=record.name, height=record.height, capture=record.capture, created_at=record.created_at,
+                   cameras=[CameraCapture.model_validate(c) for c in record.cameras])
+
+
+class SessionOut(BaseModel):
+    id: int
+    kind: str
+    name: str
+    created_at: str
+    positions: list[PositionOut] = []
+
+    @classmethod
+    def of(cls, record: SessionRecord, positions: list[PositionRecord] | None = None) -> SessionOut:
+        return cls(id=record.id, kind=record.kind, name=record.name, created_at=record.created_at,
+                   positions=[PositionOut.of(p) for p in positions or []])
+
+
+class JobOut(BaseModel):
+    id: int
+    kind: str
+    session_id: int | None
+    method: str
+    status: Literal["queued", "running", "succeeded", "failed", "cancelled"]
+    stage: str
+    progress: float
+    cancel_requested: bool
+    version: int | None
+    error: str | None
+    outcome: dict[str, Any]
+    created_at: str
+    started_at: str | None
+    finished_at: str | None
+
+    @classmethod
+    def of(cls, job: JobRecord) -> JobOut:
+        return cls(id=job.id, kind=job.kind, session_id=job.session_id, method=job.method, status=job.status.value,
+                   stage=job.stage, progress=job.progress, cancel_requested=job.cancel_requested,
+                   version=job.version, error=job.error, outcome=job.outcome, created_at=job.created_at,
+                   started_at=job.started_at, finished_at=job.finished_at)
+
+
+class VersionOut(BaseModel):
+    version: int
+    created_at: str
+    method: str
+    origin: str
+    job_id: int | None
+    session_id: int | None
+    current: bool
+    gate_passed: bool
+    gate_reasons: list[str]
+    sha256: str
+
+    @classmethod
+    def of(cls, record: VersionRecord, current: CurrentRecord | None) -> VersionOut:
+        return cls(version=record.version, created_at=record.created_at, method=record.method, origin=record.origin,
+                   job_id=record.job_id, session_id=record.session_id,
+                   current=current is not None and current.version == record.version,
+                   gate_passed=record.gate_passed, gate_reasons=list(record.gate_reasons), sha256=record.sha256)
+
+
+class CameraChangeOut(BaseModel):
+    serial: str
+    translation_mm: float
+    rotation_deg: float
+
+
+class DiffOut(BaseModel):
+    a: int
+    b: int
+    cameras: list[CameraChangeOut]
+    only_in_a: list[str]
+    only_in_b: list[str]
+
+    @classmethod
+    def of(cls, diff: VersionDiff) -> DiffOut:
+        return cls(a=diff.a, b=diff.b, only_in_a=list(diff.only_in_a), only_in_b=list(diff.only_in_b),
+                   cameras=[CameraChangeOut(serial=c.serial, translation_mm=c.translation_mm,
+                                            rotation_deg=c.rotation_deg) for c in diff.cameras])
+
+
+class Activated(BaseModel):
+    version: int
+    current: bool = True
+    reason: str
+
+
+class CameraOut(BaseModel):
+    serial: str
+    row: int | None
+    col: int | None
+    state: str
+    connected: bool
+    last_frame_time_s: float | None
+    dropped_frames: int
+    temperature_c: float | None
+    detail: str
+
+
+class TokenOut(BaseModel):
+    id: str
+    role: Role
+    name: str
+    created_at: str
+    revoked_at: str | None
+
+    @classmethod
+    def of(cls, record: TokenRecord) -> TokenOut:
+        return cls(id=record.id, role=record.role, name=record.name, created_at=record.created_at,
+                   revoked_at=record.revoked_at)
+
+
+class TokenCreated(BaseModel):
+    id: str
+    role: Role
+    token: str = Field(description="shown once; only its hash is stored")
+
+
+class WhoAmI(BaseModel):
+    token_id: str
+    role: Role
+
+    @classmethod
+    def of(cls, principal: Principal) -> WhoAmI:
+        return cls(token_id=principal.token_id, role=principal.role)
+
+
+class NightlyRunOut(BaseModel):
+    slot: str
+    status: str
+    action: str
+    reason: str
+    details: dict[str, Any]
+    session_id: int | None
+    job_id: int | None
+    version: int | None
+    started_at: str
+    finished_at: str | None
+
+    @classmethod
+    def of(cls, record: NightlyRunRecord) -> NightlyRunOut:
+        return cls(slot=record.slot, status=record.status, action=record.action, reason=record.reason,
+                   details=record.details, session_id=record.session_id, job_id=record.job_id,
+                   version=record.version, started_at=record.started_at, finished_at=record.finished_at)
+
+
+class EventOut(BaseModel):
+    id: int
+    at: str
+    kind: str
+    data: dict[str, Any]
+
+    @classmethod
+    def of(cls, event: EventRecord) -> EventOut:
+        return cls(id=event.id, at=event.at, kind=event.kind, data=event.data)
+
+
+class Page(BaseModel, Generic[Item]):
+    """A list in the ``data`` + ``count`` envelope."""
+
+    data: list[Item]
+    count: int
+
+    @classmethod
+    def of(cls, items: list[Item]) -> Page[Item]:
+        return cls(data=items, count=len(items))

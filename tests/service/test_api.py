@@ -1,0 +1,273 @@
+"""The API over a playback booth of the quick virtual booth: capture a session, calibrate, publish,
+fetch, roll back; idempotent captures, one capture at a time, private previews, events."""
+
+from __future__ import annotations
+
+import shutil
+import threading
+import warnings
+from collections.abc import Iterator, Sequence
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from calibration.metrics import ground_truth_errors
+from calibration.transforms import make_transform
+from cameras.interface import Burst, StreamProfile
+from cameras.playback_backend import PlaybackBackend
+from cameras.recording_set import load_ground_truth
+from cameras.synth import synthesize
+from service.app import create_app
+from service.auth import create_token
+from service.extrinsics_document import ExtrinsicsDocument
+from service.publishing import GateVerdict
+from service.settings import load_settings
+from service.store import Role, Store, open_store
+
+with warnings.catch_warnings():  # starlette prefers httpx2; httpx is what this project installs
+    warnings.filterwarnings("ignore", message="Using `httpx` with `starlette.testclient`")
+    from fastapi.testclient import TestClient
+
+QUICK_SEED = 11
+HOST = "testserver"
+HEIGHTS, CAPTURES_PER_HEIGHT = (1, 2, 3, 4), 2  # the quick booth's protocol
+MAX_ROTATION_DEG, MAX_TRANSLATION_MM = 0.3, 3.0  # the global method on the quick booth (issue 5: 0.05 / 1.1)
+CALIBRATED_CACHE = "quick-calibrated-service"  # this module's data folder once calibrated, for test_nightly
+GATE_WAIT_S = 30.0  # bounded wait for the held capture in the concurrency test
+
+
+def quick_recordings(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The quick booth's recording set, rendered once per test session."""
+    root = tmp_path_factory.getbasetemp() / f"quick-seed{QUICK_SEED}"
+    if not (root / "booth.toml").is_file():
+        synthesize(root, scenario="quick", seed=QUICK_SEED)
+    return root
+
+
+class HeldBackend:
+    """A playback booth whose captures wait for ``release`` (to hold one capture while another arrives)."""
+
+    def __init__(self, root: Path) -> None:
+        self.inner = PlaybackBackend(root)
+        self.name, self.booth = self.inner.name, self.inner.booth
+        self.entered, self.release = threading.Event(), threading.Event()
+
+    def list_devices(self) -> tuple:
+        return self.inner.list_devices()
+
+    def open(self, profile: StreamProfile | None = None) -> None:
+        self.inner.open(profile)
+
+    def capture(self, height: int, frames: int, serials: Sequence[str] | None = None) -> Burst:
+        self.entered.set()
+        assert self.release.wait(GATE_WAIT_S)
+        return self.inner.capture(height, frames, serials)
+
+    def health(self) -> dict:
+        return self.inner.health()
+
+    def close(self) -> None:
+        self.inner.close()
+
+
+@dataclass
+class Booth:
+    client: TestClient
+    operator: dict[str, str]
+    reader: dict[str, str]
+    recordings: Path
+    data: Path
+    session: int
+    captures: list[dict[str, Any]]
+    job: dict[str, Any]
+
+
+def _service(data: Path, recordings: Path, backend: Any = None) -> tuple[TestClient, dict[str, str], dict[str, str]]:
+    store = open_store(data / "booth.db")
+    operator, reader = create_token(store, Role.OPERATOR)[1], create_token(store, Role.READER)[1]
+    store.close()
+    settings = load_settings(data_dir=data, playback_dir=recordings, nightly_cron="", allowed_hosts=[HOST])
+    app = create_app(settings, backend=backend, start_worker=False)
+    return TestClient(app), {"Authorization": f"Bearer {operator}"}, {"Authorization": f"Bearer {reader}"}
+
+
+def _keep_for_later(store: Store, data: Path, cache: Path) -> None:
+    """A consistent copy of the calibrated data folder (database checkpointed, no writer running)."""
+    if not cache.exists():
+        store.connection().execute("PRAGMA wal_checkpoint(TRUNCATE)")
+        shutil.copytree(data, cache)
+
+
+@pytest.fixture(scope="module")
+def booth(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Booth]:
+    recordings = quick_recordings(tmp_path_factory)
+    data = tmp_path_factory.mktemp("api")
+    client, operator, reader = _service(data, recordings)
+    with client:
+        created = client.post("/api/sessions", json={"name": "quick"}, headers=operator)
+        assert created.status_code == 201
+        session = created.json()["id"]
+        captures = []
+        for height in HEIGHTS:
+            for capture in range(1, CAPTURES_PER_HEIGHT + 1):
+                response = client.post(f"/api/sessions/{session}/captures", json={"height": height},
+                                       headers={**operator, "Idempotency-Key": f"h{height}c{capture}"})
+                assert response.status_code == 201, response.text
+                captures.append(response.json())
+        started = client.post(f"/api/sessions/{session}/calibrate", headers=operator)
+        assert started.status_code == 202
+        context = client.app.state.context
+        context.worker.run_burst()
+        job = client.get(f"/api/jobs/{started.json()['job_id']}", headers=operator).json()
+        _keep_for_later(context.store, data, tmp_path_factory.getbasetemp() / CALIBRATED_CACHE)
+        yield Booth(client, operator, reader, recordings, data, session, captures, job)
+
+
+def test_a_captured_session_calibrates_into_the_first_current_version(booth: Booth) -> None:
+    names = [capture["position"] for capture in booth.captures]
+    assert names == [f"h{h:02d}-c{c}" for h in HEIGHTS for c in range(1, CAPTURES_PER_HEIGHT + 1)]
+    assert all(len(capture["cameras"]) == 12 and all(c["serial"] and c["ok"] for c in capture["cameras"])
+               for capture in booth.captures)
+    assert booth.job["status"] == "succeeded" and booth.job["version"] == 1 and booth.job["error"] is None
+
+    response = booth.client.get("/api/extrinsics", headers=booth.reader)
+    document = ExtrinsicsDocument.model_validate_json(response.text)
+    truth = load_ground_truth(booth.recordings)
+    errors = ground_truth_errors(document.transforms(), truth.T_reference_from_camera, document.reference_camera)
+    assert document.version == 1 and len(document.cameras) == 12 and document.units == "metres"
+    assert document.method == "global" and {c.verdict for c in document.cameras} == {"ok"}
+    assert errors.max_rotation_deg <= MAX_ROTATION_DEG and errors.max_translation_mm <= MAX_TRANSLATION_MM
+    assert document.source["session"] == booth.session
+    session_folder = booth.data / "sessions" / f"{booth.session:06d}"
+    assert len(list(session_folder.glob("h*-c*/*.bag"))) == 96  # re-runnable offline with `booth calibrate`
+
+
+def test_the_report_says_what_the_version_was_made_of(booth: Booth) -> None:
+    report = booth.client.get("/api/calibrations/1/report", headers=booth.reader).json()
+
+    assert report["version"] == 1 and report["published"] and report["publish_reason"] == "first calibration"
+    assert len(report["cameras"]) == 12 and report["uncalibrated"] == []
+    assert report["ground_truth"]["max_rotation_deg"] <= MAX_ROTATION_DEG
+    assert booth.client.get("/api/calibrations/99/report", headers=booth.reader).status_code == 404
+
+
+def test_a_repeated_idempotency_key_returns_the_first_capture_and_a_changed_body_is_refused(booth: Booth) -> None:
+    first = booth.captures[0]
+    repeat = booth.client.post(f"/api/sessions/{booth.session}/captures", json={"height": 1},
+                               headers={**booth.operator, "Idempotency-Key": "h1c1"})
+    changed = booth.client.post(f"/api/sessions/{booth.session}/captures", json={"height": 2},
+                                headers={**booth.operator, "Idempotency-Key": "h1c1"})
+
+    assert repeat.status_code == 201 and repeat.json() == first
+    assert changed.status_code == 422 and "different request" in changed.json()["detail"]
+    positions = booth.client.get(f"/api/sessions/{booth.session}", headers=booth.operator).json()["positions"]
+    assert len(positions) == len(HEIGHTS) * CAPTURES_PER_HEIGHT
+
+
+def test_etag_if_none_match_and_the_calibmarker_format(booth: Booth) -> None:
+    first = booth.client.get("/api/extrinsics", headers=booth.reader)
+    again = booth.client.get("/api/extrinsics", headers={**booth.reader, "If-None-Match": first.headers["etag"]})
+    marker = booth.client.get("/api/extrinsics?format=calibmarker", headers=booth.reader)
+
+    assert again.status_code == 304 and again.headers["etag"] == first.headers["etag"] and not again.content
+    assert marker.text.startswith("numCams=12\nidCam:0=") and marker.headers["etag"] != first.headers["etag"]
+    assert booth.client.get("/api/extrinsics/1", headers=booth.reader).text == first.text
+
+
+def test_a_stored_version_is_activated_diffed_and_rolled_back(booth: Booth) -> None:
+    context = booth.client.app.state.context
+    current = context.publisher.current().document
+    moved = current.model_copy(deep=True)
+    pose = np.asarray(moved.cameras[5].T_reference_from_camera) @ make_transform(np.eye(3), [0.0, 0.0, 0.01])
+    moved.cameras[5] = moved.cameras[5].model_copy(update={"T_reference_from_camera": pose.tolist()})
+    context.publisher.publish(moved, origin="calibrate", verdict=GateVerdict(False, ("held back",)),
+                              make_current=False, reason="held back")
+    before = booth.client.get("/api/extrinsics", headers=booth.reader)
+
+    activated = booth.client.post("/api/extrinsics/2/activate", headers=booth.operator)
+    after = booth.client.get("/api/extrinsics", headers={**booth.reader, "If-None-Match": before.headers["etag"]})
+    diff = booth.client.get("/api/extrinsics/diff?a=1&b=2", headers=booth.reader).json()
+    history = booth.client.get("/api/extrinsics/history", headers=booth.reader).json()
+    rolled_back = booth.client.post("/api/extrinsics/1/activate", headers=booth.operator)
+
+    assert before.json()["version"] == 1
+    assert activated.status_code == 200 and after.status_code == 200 and after.json()["version"] == 2
+    change = {c["serial"]: c for c in diff["cameras"]}[moved.cameras[5].serial]
+    assert change["translation_mm"] == pytest.approx(10.0) and change["rotation_deg"] == pytest.approx(0.0, abs=1e-6)
+    assert history["count"] == 2 and [v["current"] for v in history["data"]] == [True, False]
+    assert rolled_back.status_code == 200
+    assert booth.client.get("/api/extrinsics", headers=booth.reader).json()["version"] == 1
+
+
+def test_events_stream_the_jobs_progress(booth: Booth) -> None:
+    text = booth.client.get("/api/events?after=0&follow=false", headers=booth.operator).text
+
+    assert "event: capture" in text and "event: job" in text and "event: version" in text
+    assert '"status": "succeeded"' in text and '"stage": "features"' in text
+
+
+def test_the_booth_says_its_rows_and_the_heights_it_can_serve(booth: Booth) -> None:
+    layout = booth.client.get("/api/booth", headers=booth.reader).json()
+
+    assert layout["backend"] == "playback" and layout["heights"] == list(HEIGHTS)
+    assert len(layout["rows"]) == 3 and layout["reference"] == layout["rows"][0][0]
+
+
+def test_cameras_list_with_status_and_a_private_uncached_preview(booth: Booth) -> None:
+    files_before = sorted(p for p in booth.data.rglob("*") if p.is_file() and "booth.db" not in p.name)
+    cameras = booth.client.get("/api/cameras", headers=booth.operator).json()
+    preview = booth.client.get("/api/cameras/213622070102/preview", headers=booth.operator)
+    files_after = sorted(p for p in booth.data.rglob("*") if p.is_file() and "booth.db" not in p.name)
+
+    assert cameras["count"] == 12 and {c["state"] for c in cameras["data"]} == {"ready"}
+    assert preview.status_code == 200 and preview.headers["content-type"] == "image/jpeg"
+    assert preview.content[:3] == b"\xff\xd8\xff" and preview.headers["cache-control"] == "no-store"
+    assert preview.headers["x-three-faces"] in ("true", "false") and preview.headers["x-cube-seen"] == "true"
+    assert files_before == files_after  # previews are never written to disk
+    assert booth.client.get("/api/cameras/000000000000/preview", headers=booth.operator).status_code == 404
+
+
+def test_errors_are_problem_json(booth: Booth) -> None:
+    missing = booth.client.get("/api/sessions/999", headers=booth.operator)
+    invalid = booth.client.post(f"/api/sessions/{booth.session}/captures", json={"height": 0},
+                                headers=booth.operator)
+    finished = booth.client.post(f"/api/jobs/{booth.job['id']}/cancel", headers=booth.operator)
+    unknown = booth.client.post(f"/api/sessions/{booth.session}/calibrate", json={"method": "magic"},
+                                headers=booth.operator)
+
+    assert missing.status_code == 404 and missing.json()["detail"] == "session 999 does not exist"
+    assert invalid.status_code == 422 and invalid.json()["detail"].startswith("body.height")
+    assert finished.status_code == 409 and "already succeeded" in finished.json()["detail"]
+    assert unknown.status_code == 422 and "unknown calibration method 'magic'" in unknown.json()["detail"]
+    assert {r.headers["content-type"] for r in (missing, invalid, finished, unknown)} == {"application/problem+json"}
+
+
+def test_a_queued_job_is_cancelled_at_once(booth: Booth) -> None:
+    job_id = booth.client.post(f"/api/sessions/{booth.session}/calibrate", headers=booth.operator).json()["job_id"]
+
+    cancelled = booth.client.post(f"/api/jobs/{job_id}/cancel", headers=booth.operator).json()
+
+    assert cancelled["status"] == "cancelled" and cancelled["version"] is None
+    assert booth.client.app.state.context.worker.run_burst() == []  # nothing left to run
+
+
+def test_two_simultaneous_captures_one_runs_the_other_gets_409_naming_it(
+    tmp_path: Path, tmp_path_factory: pytest.TempPathFactory
+) -> None:
+    backend = HeldBackend(quick_recordings(tmp_path_factory))
+    client, operator, _ = _service(tmp_path, backend.inner.root, backend)
+    with client, ThreadPoolExecutor(max_workers=1) as pool:
+        session = client.post("/api/sessions", headers=operator).json()["id"]
+        first = pool.submit(client.post, f"/api/sessions/{session}/captures", json={"height": 1}, headers=operator)
+        assert backend.entered.wait(GATE_WAIT_S)
+        second = client.post(f"/api/sessions/{session}/captures", json={"height": 2}, headers=operator)
+        backend.release.set()
+        first_response = first.result(timeout=GATE_WAIT_S)
+
+    assert first_response.status_code == 201 and first_response.json()["position"] == "h01-c1"
+    assert second.status_code == 409
+    assert second.json()["detail"].startswith(f"a capture of height 1 for session {session} is running")
