@@ -272,6 +272,10 @@ class CaptureDesk:
         self.feature_params = feature_params
         self._lock = threading.Lock()
         self._running = ""
+        # the rendered preview of each camera's latest frame, in memory only: segmenting and fitting
+        # the cube again for every refresh of an unchanged frame is what slowed the page's first load
+        self._previews: dict[str, tuple[RGBDFrame, Preview]] = {}
+        self._previews_lock = threading.Lock()
 
     def create_session(self, kind: str = "full", name: str = "") -> SessionRecord:
         session = self.store.create_session(kind, name)
@@ -347,7 +351,14 @@ class CaptureDesk:
         if frame is None:
             raise NoFrameError(f"camera {serial} has no frame yet: capture a position first ({self.backend.name} "
                                "booth: previews show the last capture)")
-        return render_preview(frame, self.feature_params, booth.cube_edge_m)
+        with self._previews_lock:
+            cached = self._previews.get(serial)
+        if cached is not None and cached[0] is frame:
+            return cached[1]
+        preview = render_preview(frame, self.feature_params, booth.cube_edge_m)
+        with self._previews_lock:
+            self._previews[serial] = (frame, preview)
+        return preview
 
     def _live_frame(self, serial: str) -> RGBDFrame | None:
         with self._exclusive(f"a preview of camera {serial}"):

@@ -217,6 +217,7 @@ def test_the_booth_says_its_rows_and_the_heights_it_can_serve(booth: Booth) -> N
     assert len(layout["rows"]) == 3 and layout["reference"] == layout["rows"][0][0]
 
 
+
 def test_cameras_list_with_status_and_a_private_uncached_preview(booth: Booth) -> None:
     files_before = sorted(p for p in booth.data.rglob("*") if p.is_file() and "booth.db" not in p.name)
     cameras = booth.client.get("/api/cameras", headers=booth.operator).json()
@@ -229,6 +230,24 @@ def test_cameras_list_with_status_and_a_private_uncached_preview(booth: Booth) -
     assert preview.headers["x-three-faces"] in ("true", "false") and preview.headers["x-cube-seen"] == "true"
     assert files_before == files_after  # previews are never written to disk
     assert booth.client.get("/api/cameras/000000000000/preview", headers=booth.operator).status_code == 404
+
+
+def test_an_unchanged_frame_is_not_rendered_again(booth: Booth, monkeypatch: pytest.MonkeyPatch) -> None:
+    import service.app  # noqa: PLC0415
+
+    renders: list[str] = []
+    real_render = service.app.render_preview
+
+    def counting_render(frame: Any, *args: Any) -> Any:
+        renders.append(frame.serial)
+        return real_render(frame, *args)
+
+    monkeypatch.setattr(service.app, "render_preview", counting_render)
+    first = booth.client.get("/api/cameras/213622070103/preview", headers=booth.operator)
+    again = booth.client.get("/api/cameras/213622070103/preview", headers=booth.operator)
+
+    assert first.status_code == again.status_code == 200 and again.content == first.content
+    assert renders.count("213622070103") <= 1  # at most the first request segments the frame
 
 
 def test_errors_are_problem_json(booth: Booth) -> None:
