@@ -300,14 +300,16 @@ def broken_service(services: dict[str, Service]) -> Service:
 # The browser
 
 
-@pytest.fixture(scope="session")
+# package scope, not session: the sync driver keeps an event loop running on the main thread until
+# it stops, and tests of other packages that call asyncio.run() must not meet it
+@pytest.fixture(scope="package")
 def playwright(browser_tools: None) -> Iterator[Playwright]:
     assert sync_playwright is not None
     with sync_playwright() as driver:
         yield driver
 
 
-@pytest.fixture(scope="session")
+@pytest.fixture(scope="package")
 def browser(playwright: Playwright) -> Iterator[Browser]:
     launched = playwright.chromium.launch(executable_path=str(CHROMIUM), args=CHROMIUM_ARGS)
     try:
