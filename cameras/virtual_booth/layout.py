@@ -8,6 +8,7 @@ image's x axis (columns) points down in the world.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from enum import IntEnum
 from functools import lru_cache
@@ -187,6 +188,20 @@ class VirtualBooth:
     cameras: tuple[VirtualCamera, ...]
     positions: tuple[CubePosition, ...]
     static_scene: tuple[Primitive, ...]
+
+    def with_camera_moved(self, serial: str, depth_from_moved: np.ndarray) -> VirtualBooth:
+        """The booth after camera ``serial`` was knocked: its pose becomes ``world_from_depth @
+        depth_from_moved`` (4, 4; metres) and its housing moves with it. Everything else, the
+        cube positions and the seed included, stays as it was, so renders differ only by the move."""
+        camera = self.camera(serial)
+        moved = dataclasses.replace(camera, world_from_depth=camera.world_from_depth @ np.asarray(depth_from_moved))
+        cameras = tuple(moved if c.serial == serial else c for c in self.cameras)
+        housing = _housings((moved,))[0]
+        static = tuple(
+            housing if isinstance(p, Box) and p.material is Material.HOUSING and p.owner == serial else p
+            for p in self.static_scene
+        )
+        return dataclasses.replace(self, cameras=cameras, static_scene=static)
 
     @property
     def rows(self) -> tuple[tuple[str, ...], ...]:

@@ -352,3 +352,24 @@ def test_standard_render_time(standard: VirtualBooth) -> None:
     per_recording_s = (time.perf_counter() - start) / len(standard.cameras)
     print(f"render_recording at 848x480, 3 frames: {per_recording_s * 1000:.0f} ms")
     assert per_recording_s < 0.25
+
+
+def test_a_moved_camera_moves_alone_with_its_housing() -> None:
+    from calibration.transforms import make_transform  # noqa: PLC0415
+    from cameras.virtual_booth.layout import Box, Material  # noqa: PLC0415
+
+    booth = build_booth(load_scenario("quick"), 3)
+    serial = booth.rows[1][2]
+    knock = make_transform(np.eye(3), [0.01, 0.0, 0.0])
+
+    moved = booth.with_camera_moved(serial, knock)
+
+    np.testing.assert_allclose(moved.camera(serial).world_from_depth, booth.camera(serial).world_from_depth @ knock)
+    for camera in booth.cameras:
+        if camera.serial != serial:
+            np.testing.assert_array_equal(moved.camera(camera.serial).world_from_depth, camera.world_from_depth)
+    housings = {p.owner: p for p in moved.static_scene if isinstance(p, Box) and p.material is Material.HOUSING}
+    before = {p.owner: p for p in booth.static_scene if isinstance(p, Box) and p.material is Material.HOUSING}
+    shift = housings[serial].world_from_box[:3, 3] - before[serial].world_from_box[:3, 3]
+    assert np.linalg.norm(shift) == pytest.approx(0.01, abs=1e-9)
+    assert [p.name for p in moved.positions] == [p.name for p in booth.positions]

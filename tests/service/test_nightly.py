@@ -4,7 +4,6 @@ publishes exactly when it should, and records what it did and why."""
 
 from __future__ import annotations
 
-import dataclasses
 import shutil
 import warnings
 from collections.abc import Iterator
@@ -118,15 +117,9 @@ def test_a_night_runs_exactly_once_across_restarts(tmp_path: Path) -> None:
 
 
 def bumped(booth: VirtualBooth, serial: str) -> VirtualBooth:
-    """The booth after someone bumped one camera: BUMP_MM sideways and BUMP_DEG about its y axis.
-
-    The virtual booth has no API to move a camera yet, so the camera is replaced in the frozen
-    booth (its housing, seen by no camera here, stays); the renderer then renders the moved camera.
-    """
+    """The booth after someone bumped one camera: BUMP_MM sideways and BUMP_DEG about its y axis."""
     knock = make_transform(Rotation.from_rotvec([0.0, np.radians(BUMP_DEG), 0.0]), [BUMP_MM / 1000, 0.0, 0.0])
-    cameras = tuple(dataclasses.replace(c, world_from_depth=c.world_from_depth @ knock) if c.serial == serial else c
-                    for c in booth.cameras)
-    return dataclasses.replace(booth, cameras=cameras)
+    return booth.with_camera_moved(serial, knock)
 
 
 def render_parked_nights(out: Path) -> VirtualBooth:
