@@ -20,6 +20,7 @@ from calibration.observation import CUBE_EDGE_M, CubeObservation, RejectedObserv
 from calibration.point_cloud import CubeCloud, PointCloudParams, cube_point_cloud, median_depth
 from calibration.rgbd import RGBDFrame
 from calibration.segmentation import CubeMask, SegmentationParams, segment_cube
+from calibration.stopwatch import Stopwatch
 
 UNKNOWN_SERIAL = ""  # the serial of an observation made from no frames at all
 
@@ -52,21 +53,6 @@ class ObservationDiagnostics:
     timings_s: dict[str, float] = field(default_factory=dict)
 
 
-class _Stopwatch:
-    """Stage timings from an injected clock; without one it records nothing (the core reads no clocks)."""
-
-    def __init__(self, clock: Callable[[], float] | None) -> None:
-        self._clock = clock
-        self._last = clock() if clock else 0.0
-        self.timings_s: dict[str, float] = {}
-
-    def lap(self, stage: str) -> None:
-        if self._clock is not None:
-            now = self._clock()
-            self.timings_s[stage] = now - self._last
-            self._last = now
-
-
 def _check_burst(frames: Sequence[RGBDFrame]) -> str | None:
     """Why a burst cannot be used, or None."""
     if not frames:
@@ -96,7 +82,7 @@ def observe_cube_with_diagnostics(
     seconds) turns on stage timings."""
     params = params or FeatureParams()
     serial = frames[0].serial if frames else UNKNOWN_SERIAL
-    watch = _Stopwatch(clock)
+    watch = Stopwatch(clock)
 
     def reject(reason: str, mask: CubeMask | None = None, cloud: CubeCloud | None = None) -> ObservationDiagnostics:
         return ObservationDiagnostics(

@@ -29,7 +29,13 @@ from calibration.cube_symmetry import (
     score_relative_pose,
 )
 from calibration.errors import CalibrationError
-from calibration.metrics import M_TO_MM, PositionReconstruction, reconstruct_positions, table1_from_reconstructions
+from calibration.metrics import (
+    M_TO_MM,
+    PositionReconstruction,
+    camera_residuals,
+    reconstruct_positions,
+    table1_from_reconstructions,
+)
 from calibration.observation import CUBE_EDGE_M, CubeObservation, RejectedObservation
 from calibration.procrustes import (
     DEFAULT_ALPHA,
@@ -510,22 +516,6 @@ def find_outliers(
     return outliers
 
 
-def _residuals(serial: str, reconstructions: Sequence[PositionReconstruction]) -> tuple[float | None, float | None]:
-    """Mean face-centre distance (mm) and normal angle (deg) to the other cameras at shared positions."""
-    distances, angles = [], []
-    for reconstruction in reconstructions:
-        if serial not in reconstruction.serials or len(reconstruction.serials) < 2:
-            continue
-        i = reconstruction.serials.index(serial)
-        pair_distances, pair_angles = reconstruction.pairwise()
-        others = np.arange(len(reconstruction.serials)) != i
-        distances.append(pair_distances[i, others].mean())
-        angles.append(pair_angles[i, others].mean())
-    if not distances:
-        return None, None
-    return float(np.mean(distances) * M_TO_MM), float(np.degrees(np.mean(angles)))
-
-
 def _cube_pose(reconstruction: PositionReconstruction) -> CubePose:
     rotation = Rotation.from_matrix(reconstruction.reference_from_cube[:, :3, :3]).mean().as_matrix()
     pose = np.eye(4)
@@ -665,7 +655,7 @@ def _cameras(
         for j, serial in enumerate(row):
             if serial not in transforms:
                 continue
-            residual_mm, residual_deg = _residuals(serial, views)
+            residual_mm, residual_deg = camera_residuals(serial, views)
             # A position counts when someone else saw it too: only then did it take part in an edge.
             positions = tuple(view.position for view in views if serial in view.serials and len(view.serials) > 1)
             cameras.append(

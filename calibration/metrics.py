@@ -78,6 +78,25 @@ class PositionReconstruction:
         return distances, angles
 
 
+def camera_residuals(
+    serial: str, reconstructions: Sequence[PositionReconstruction]
+) -> tuple[float | None, float | None]:
+    """A camera's residual: its mean face-centre distance (mm) and normal angle (deg) to the other
+    cameras at the positions they share; None where it shares none."""
+    distances, angles = [], []
+    for reconstruction in reconstructions:
+        if serial not in reconstruction.serials or len(reconstruction.serials) < 2:
+            continue
+        i = reconstruction.serials.index(serial)
+        pair_distances, pair_angles = reconstruction.pairwise()
+        others = np.arange(len(reconstruction.serials)) != i
+        distances.append(pair_distances[i, others].mean())
+        angles.append(pair_angles[i, others].mean())
+    if not distances:
+        return None, None
+    return float(np.mean(distances) * M_TO_MM), float(np.degrees(np.mean(angles)))
+
+
 def reconstruct_positions(
     observations: Iterable[CubeObservation],
     reference_from_camera: Mapping[str, np.ndarray],

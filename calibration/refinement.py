@@ -46,7 +46,12 @@ from calibration.depth_model import (
     normalised_pixels,
 )
 from calibration.errors import CalibrationError
-from calibration.metrics import M_TO_MM, PositionReconstruction, reconstruct_positions, table1_from_reconstructions
+from calibration.metrics import (
+    M_TO_MM,
+    camera_residuals,
+    reconstruct_positions,
+    table1_from_reconstructions,
+)
 from calibration.observation import CubeObservation
 from calibration.result import (
     CalibrationResult,
@@ -54,6 +59,7 @@ from calibration.result import (
     OutlierObservation,
     UncalibratedCamera,
 )
+from calibration.stopwatch import Stopwatch
 from calibration.transforms import make_transform
 from calibration.uncertainty import (
     FoldModel,
@@ -790,21 +796,6 @@ class GlobalRefinement:
     timings_s: dict[str, float] = field(default_factory=dict)
 
 
-class _Timer:
-    """Seconds per stage from an injected clock (the calibration core reads no clocks itself)."""
-
-    def __init__(self, clock: Callable[[], float] | None) -> None:
-        self._clock = clock
-        self._last = clock() if clock else 0.0
-        self.timings_s: dict[str, float] = {}
-
-    def lap(self, stage: str) -> None:
-        if self._clock is not None:
-            now = self._clock()
-            self.timings_s[stage] = self.timings_s.get(stage, 0.0) + now - self._last
-            self._last = now
-
-
 def can_refine(initial: CalibrationResult) -> bool:
     """True when the graph solution placed the reference camera, which the global solve holds fixed."""
     return any(camera.serial == initial.reference_camera for camera in initial.cameras)
@@ -824,7 +815,7 @@ def refine_global_details(
     """
     if not can_refine(initial):
         raise CalibrationError(f"the graph solution did not place the reference camera {initial.reference_camera}")
-    timer = _Timer(clock)
+    timer = Stopwatch(clock)
     cameras = {c.serial: CameraState(c.T_reference_from_camera, DepthCorrection(1.0)) for c in initial.cameras}
     cube_poses = {pose.position: pose.T_reference_from_cube for pose in initial.cube_poses}
     symmetries = {(s.serial, s.position): s.index for s in initial.symmetries}
@@ -883,22 +874,6 @@ def refine_global(
     return assemble_result(initial, details, rows, intrinsics)
 
 
-def _residuals(serial: str, reconstructions: Sequence[PositionReconstruction]) -> tuple[float | None, float | None]:
-    """Mean face-centre distance (mm) and normal angle (deg) to the other cameras at shared positions."""
-    distances, angles = [], []
-    for reconstruction in reconstructions:
-        if serial not in reconstruction.serials or len(reconstruction.serials) < 2:
-            continue
-        i = reconstruction.serials.index(serial)
-        pair_distances, pair_angles = reconstruction.pairwise()
-        others = np.arange(len(reconstruction.serials)) != i
-        distances.append(pair_distances[i, others].mean())
-        angles.append(pair_angles[i, others].mean())
-    if not distances:
-        return None, None
-    return float(np.mean(distances) * M_TO_MM), float(np.degrees(np.mean(angles)))
-
-
 def assemble_result(
     initial: CalibrationResult,
     details: GlobalRefinement,
@@ -920,7 +895,7 @@ def assemble_result(
             reason = "none of its observations was left for the global solve (all were outliers)"
             uncalibrated.append(UncalibratedCamera(camera.serial, camera.row, camera.col, reason))
             continue
-        residual_mm, residual_deg = _residuals(camera.serial, reconstructions)
+        residual_mm, residual_deg = camera_residuals(camera.serial, reconstructions)
         positions = tuple(r.position for r in reconstructions if camera.serial in r.serials and len(r.serials) > 1)
         heldout = details.heldout.get(camera.serial)
         pose_sigma = uncertainty.get(camera.serial, PoseUncertainty(0.0, 0.0))
