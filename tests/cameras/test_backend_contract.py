@@ -29,7 +29,7 @@ from cameras.interface import (
     register_backend,
 )
 from cameras.live import LiveBackend
-from cameras.playback_backend import IsolatedPool, PlaybackBackend
+from cameras.playback_backend import PlaybackBackend
 from cameras.synth import booth_config_for, synthesize
 from cameras.virtual_backend import VirtualBackend
 from cameras.virtual_booth import build_booth, load_scenario
@@ -63,23 +63,10 @@ def write_scenario(folder: Path, text: str = TINY_SCENARIO) -> Path:
 
 
 @pytest.fixture(scope="module")
-def scenario(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return write_scenario(tmp_path_factory.mktemp("scenario"))
-
-
-@pytest.fixture(scope="module")
 def recording_set(tmp_path_factory: pytest.TempPathFactory, scenario: Path) -> Path:
     out = tmp_path_factory.mktemp("sets") / "contract"
     synthesize(out, scenario=str(scenario), seed=SEED, workers=2)
     return out
-
-
-@pytest.fixture(scope="module")
-def read_pool() -> Iterator[IsolatedPool]:
-    """One pool of playback readers for the module: spawning one per test would dominate its time."""
-    pool = IsolatedPool(workers=1)
-    yield pool
-    pool.shutdown()
 
 
 def playback(request: pytest.FixtureRequest, faults: Sequence[Fault]) -> PlaybackBackend:

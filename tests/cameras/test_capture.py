@@ -4,7 +4,7 @@ cost only the faulty camera (virtual booth and playback backends, one row of fou
 from __future__ import annotations
 
 import shutil
-from collections.abc import Iterator, Sequence
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -33,16 +33,11 @@ from cameras.playback_backend import IsolatedPool, PlaybackBackend
 from cameras.recording import Recording
 from cameras.recording_set import open_recording_set
 from cameras.virtual_backend import VirtualBackend
-from tests.cameras.test_backend_contract import SEED, write_scenario
+from tests.cameras.test_backend_contract import SEED
 
 FRAMES = 2
 EXTRINSIC_ATOL = 1e-6  # librealsense stores extrinsics as float32; a round trip moves them by ~1e-7
 FAULTY = "213622070102"
-
-
-@pytest.fixture(scope="module")
-def scenario(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return write_scenario(tmp_path_factory.mktemp("scenario"))
 
 
 @pytest.fixture(scope="module")
@@ -53,13 +48,6 @@ def source_set(tmp_path_factory: pytest.TempPathFactory, scenario: Path) -> Path
     for _ in range(2):
         manager.capture(1)
     return out
-
-
-@pytest.fixture(scope="module")
-def read_pool() -> Iterator[IsolatedPool]:
-    pool = IsolatedPool(workers=1)
-    yield pool
-    pool.shutdown()
 
 
 def virtual(scenario: Path, faults: Sequence[Fault] = ()) -> VirtualBackend:
