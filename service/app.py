@@ -13,6 +13,7 @@ import contextlib
 import gc
 import hashlib
 import json
+import logging
 import threading
 from collections.abc import AsyncIterator, Callable, Iterator, Mapping, Sequence
 from contextlib import asynccontextmanager
@@ -619,9 +620,17 @@ def create_app(settings: Settings, *, backend: CameraBackend | None = None, star
 # --------------------------------------------------------------------------------------------
 # Commands (``booth serve``, ``booth demo``, ``booth recalibrate``)
 
+PREVIEW_PATH_MARK = "/preview"  # the access-log path of GET /api/cameras/{serial}/preview
 DEMO_SCENARIO = "standard"
 DEMO_SEED = 1
 DEMO_RECORDINGS = "recordings"
+
+
+class PreviewAccessFilter(logging.Filter):
+    """Keeps camera-preview requests out of the access log: previews show the inside of the booth."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return not any(isinstance(arg, str) and PREVIEW_PATH_MARK in arg for arg in (record.args or ()))
 
 
 def serve_command(settings: Settings, banner: Sequence[str] = ()) -> int:
@@ -642,7 +651,10 @@ def serve_command(settings: Settings, banner: Sequence[str] = ()) -> int:
         print(line)
     app = create_app(settings)
     gc.freeze()  # the imports' objects (numpy, open3d, FastAPI) leave the collector's work: shorter pauses
-    uvicorn.run(app, host=settings.host, port=settings.port, log_level="info")
+    config = uvicorn.Config(app, host=settings.host, port=settings.port, log_level="info")
+    # uvicorn sets up its loggers while building the config: filter after that, before serving
+    logging.getLogger("uvicorn.access").addFilter(PreviewAccessFilter())
+    uvicorn.Server(config).run()
     return 0
 
 

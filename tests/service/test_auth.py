@@ -204,3 +204,17 @@ def test_the_service_refuses_to_start_without_any_token_outside_demo(tmp_path: P
 
     with pytest.raises(SettingsError, match="booth token create"), TestClient(app):
         pass
+
+
+def test_preview_requests_are_kept_out_of_the_access_log() -> None:
+    import logging  # noqa: PLC0415
+
+    from service.app import PreviewAccessFilter  # noqa: PLC0415
+
+    def access(path: str) -> logging.LogRecord:
+        return logging.LogRecord("uvicorn.access", logging.INFO, "h11_impl.py", 1, '%s - "%s %s HTTP/%s" %d',
+                                 ("127.0.0.1:5000", "GET", path, "1.1", 200), None)
+
+    keep = PreviewAccessFilter()
+    assert not keep.filter(access("/api/cameras/213622070102/preview"))
+    assert keep.filter(access("/api/extrinsics"))
