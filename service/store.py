@@ -358,21 +358,26 @@ class Store:
         return int(self._one(f"PRAGMA {SCHEMA_VERSION_PRAGMA}")[0])
 
     def migrate(self) -> int:
-        """Apply the migrations this database lacks, each in its own transaction; returns the version."""
-        current = self.schema_version()
-        if current > len(MIGRATIONS):
-            raise StoreError(
-                f"{self.path}: schema version {current} is newer than this program knows ({len(MIGRATIONS)}); "
-                "upgrade the service"
-            )
+        """Apply the migrations this database lacks, each in its own transaction; returns the version.
+
+        The version is read inside each write transaction, so processes opening a new database at
+        once (two ``booth token create`` runs, the service and a timer) apply every step exactly once.
+        """
         connection = self.connection()
-        for number, script in enumerate(MIGRATIONS[current:], start=current + 1):
-            statements = [s.strip() for s in script.split(";") if s.strip()]
+        while True:
             with self.transaction():
-                for statement in statements:
-                    connection.execute(statement)
-                connection.execute(f"PRAGMA {SCHEMA_VERSION_PRAGMA} = {number}")
-        return self.schema_version()
+                current = self.schema_version()
+                if current > len(MIGRATIONS):
+                    raise StoreError(
+                        f"{self.path}: schema version {current} is newer than this program knows "
+                        f"({len(MIGRATIONS)}); upgrade the service"
+                    )
+                if current == len(MIGRATIONS):
+                    return current
+                for statement in (s.strip() for s in MIGRATIONS[current].split(";")):
+                    if statement:
+                        connection.execute(statement)
+                connection.execute(f"PRAGMA {SCHEMA_VERSION_PRAGMA} = {current + 1}")
 
     # -- sessions, positions, captures -------------------------------------------------------
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import multiprocessing
 import sqlite3
 import threading
 from pathlib import Path
@@ -13,6 +14,7 @@ from service.store import (
     ConflictError,
     JobStatus,
     NotFoundError,
+    Role,
     Store,
     StoreError,
     open_store,
@@ -20,6 +22,7 @@ from service.store import (
 
 SYNCHRONOUS_FULL = 2  # PRAGMA synchronous reports FULL as 2
 CLAIMERS = 4
+OPENERS = 6
 JOBS = 40
 
 
@@ -52,6 +55,28 @@ def test_reopening_is_a_no_op_and_a_newer_schema_is_refused(tmp_path: Path) -> N
 
     with pytest.raises(StoreError, match="newer than this program knows"):
         open_store(path)
+
+
+def _open_and_add_token(path: Path, index: int) -> None:
+    store = open_store(path)
+    store.add_token(f"id{index}", Role.READER, f"hash{index}")
+    store.close()
+
+
+def test_processes_creating_a_new_database_at_once_migrate_it_once(tmp_path: Path) -> None:
+    path = tmp_path / "booth.db"
+    context = multiprocessing.get_context("spawn")
+    processes = [context.Process(target=_open_and_add_token, args=(path, i)) for i in range(OPENERS)]
+    for process in processes:
+        process.start()
+    for process in processes:
+        process.join(timeout=60)
+
+    assert [p.exitcode for p in processes] == [0] * OPENERS
+    store = open_store(path)
+    assert store.schema_version() == len(MIGRATIONS)
+    assert sorted(t.id for t in store.tokens()) == sorted(f"id{i}" for i in range(OPENERS))
+    store.close()
 
 
 def test_every_queued_job_is_claimed_exactly_once_by_concurrent_claimers(store: Store) -> None:
