@@ -309,6 +309,45 @@ def _add_demo(commands: argparse._SubParsersAction) -> None:
     parser.set_defaults(handler=_service_command(_demo))
 
 
+def _backup(args: argparse.Namespace) -> int:
+    from service.backup import create_backup  # noqa: PLC0415
+
+    summary = create_backup(_service_settings(args).data_dir, Path(args.archive))
+    print(f"wrote {summary.archive}: {summary.versions} versions (current: {summary.current}), "
+          f"{summary.sessions} sessions, {summary.files} files")
+    return EXIT_OK
+
+
+def _restore(args: argparse.Namespace) -> int:
+    from service.backup import restore_backup  # noqa: PLC0415
+
+    summary, kept = restore_backup(Path(args.archive), _service_settings(args).data_dir)
+    print(f"restored {summary.archive}: {summary.versions} versions (current: {summary.current}), "
+          f"{summary.sessions} sessions")
+    if kept is not None:
+        print(f"the data folder that was there is kept at {kept}")
+    return EXIT_OK
+
+
+def _add_backup(commands: argparse._SubParsersAction) -> None:
+    backup = commands.add_parser(
+        "backup", help="archive the data folder (safe while the service runs)",
+        description="Write a .tar.gz of the database (an online SQLite snapshot), every calibration version "
+        "and every session's captures.",
+    )
+    backup.add_argument("archive", metavar="ARCHIVE", help="the .tar.gz to write (must not exist)")
+    backup.add_argument("--data", metavar="DIR", help="data folder (default: booth-data)")
+    backup.set_defaults(handler=_service_command(_backup))
+    restore = commands.add_parser(
+        "restore", help="restore a backup into the data folder (stop the service first)",
+        description="Check the archive (database integrity, every version against its SHA-256), then put it in "
+        "place; a data folder already there is renamed aside, never deleted.",
+    )
+    restore.add_argument("archive", metavar="ARCHIVE", help="a .tar.gz written by `booth backup`")
+    restore.add_argument("--data", metavar="DIR", help="data folder (default: booth-data)")
+    restore.set_defaults(handler=_service_command(_restore))
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The ``booth`` argument parser with all sub-commands."""
     parser = argparse.ArgumentParser(prog="booth", description="Calibrate a multi-camera RealSense booth.")
@@ -323,6 +362,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_token(commands)
     _add_recalibrate(commands)
     _add_demo(commands)
+    _add_backup(commands)
     return parser
 
 
