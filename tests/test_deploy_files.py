@@ -1,10 +1,17 @@
-"""The shipped example configuration is valid as it stands."""
+"""The shipped deploy files are valid as they stand: configuration, units, container file, install guide."""
 
 from __future__ import annotations
 
+import json
+import re
+import shlex
+import tomllib
 from pathlib import Path
 
+import pytest
+
 from cameras.booth_config import load_booth_config
+from service.cli import build_parser
 
 DEPLOY = Path(__file__).resolve().parents[1] / "deploy"
 
@@ -22,3 +29,31 @@ def test_example_service_settings_load(monkeypatch) -> None:
     settings = load_settings()
     assert str(settings.data_dir) == "/var/lib/booth" and settings.port == 8000
     assert settings.nightly_cron == "0 3 * * *" and settings.auto_publish
+
+
+def _booth_arguments(command_line: str) -> list[str]:
+    """The arguments after ``booth`` in a unit's ExecStart or a container's CMD."""
+    words = shlex.split(command_line)
+    return words[next(i for i, word in enumerate(words) if word.endswith("booth")) + 1:]
+
+
+@pytest.mark.parametrize("unit", ["booth.service", "booth-recalibrate.service"])
+def test_the_systemd_units_run_commands_the_cli_accepts(unit: str) -> None:
+    exec_start = next(line for line in (DEPLOY / unit).read_text().splitlines() if line.startswith("ExecStart="))
+    build_parser().parse_args(_booth_arguments(exec_start.removeprefix("ExecStart=")))
+
+
+def test_the_container_file_installs_every_package_and_runs_a_valid_command() -> None:
+    text = (DEPLOY / "Containerfile").read_text()
+    copied = set(re.findall(r"^COPY (\S+) ", text, flags=re.MULTILINE))
+    packages = tomllib.loads((DEPLOY.parent / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"]["find"]
+    assert {name.rstrip("*") for name in packages["include"]} | {"web", "pyproject.toml"} <= copied
+    assert "libusb-1.0-0" in text
+    cmd = json.loads(re.search(r"^CMD (\[.*\])$", text, flags=re.MULTILINE).group(1))
+    build_parser().parse_args(cmd[1:])
+
+
+def test_the_install_guide_names_only_files_that_ship() -> None:
+    guide = (DEPLOY / "INSTALL.md").read_text()
+    named = set(re.findall(r"/opt/booth/deploy/([\w.-]+)", guide))
+    assert named and all((DEPLOY / name).is_file() for name in named)
