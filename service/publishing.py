@@ -1,10 +1,11 @@
 """Versioned extrinsics: immutable version files, one atomic "current" pointer, the quality gate.
 
 Publishing a version: inside one write transaction the number is allocated, the document (and its
-report) is written to a temp file, fsynced, renamed and the folder fsynced, and only then the
-database commit records the version and, when it should, moves "current". A failure anywhere rolls
-the transaction back and removes the new files, so the previous version stays current and no
-reader ever sees a half-published version. Rollback is activating an older version.
+report and the report's views) is written to a temp file, fsynced, renamed and the folder fsynced,
+and only then the database commit records the version and, when it should, moves "current". A
+failure anywhere rolls the transaction back and removes the new files, so the previous version
+stays current and no reader ever sees a half-published version. Rollback is activating an older
+version.
 """
 
 from __future__ import annotations
@@ -27,6 +28,11 @@ from service.store import NotFoundError, Store, StoreError, VersionRecord
 
 VERSION_FILE = "extrinsics-v{version:06d}.json"
 REPORT_FILE = "report-v{version:06d}.json"
+# Report parts stored in files of their own (compact JSON, hashed in the report's "views"): the result
+# view's data (service/calibration_views.py), large (the cloud ~0.75 MB) and served as stored.
+RESIDUALS_VIEW, CLOUD_VIEW = "residuals", "cloud"
+VIEWS = {RESIDUALS_VIEW: "point-to-model distance histograms", CLOUD_VIEW: "merged cloud"}
+VIEW_FILE = "{key}-v{version:06d}.json"
 M_TO_MM = 1000.0
 FAILED_VERDICT = "failed"  # the global method's verdict for a camera its held-out positions contradict
 ETAG_HEX_CHARS = 32  # 128 bits of the content hash name a version's bytes
@@ -140,6 +146,14 @@ class PublishedVersion:
 
 
 @dataclass(frozen=True, slots=True)
+class StoredView:
+    """One stored view of a version: its JSON text and strong ETag (a version's data never change)."""
+
+    text: str
+    etag: str
+
+
+@dataclass(frozen=True, slots=True)
 class CameraChange:
     """How far one camera moved between two versions (mm, deg)."""
 
@@ -197,7 +211,10 @@ class Publisher:
     def publish(self, document: ExtrinsicsDocument, *, origin: str, verdict: GateVerdict, make_current: bool,
                 reason: str, report: dict[str, Any] | None = None, job_id: int | None = None,
                 session_id: int | None = None, on_commit: CommitHook | None = None) -> VersionRecord:
-        """Store ``document`` as the next version; ``on_commit`` runs inside the transaction (may veto)."""
+        """Store ``document`` as the next version; ``on_commit`` runs inside the transaction (may veto).
+
+        ``report`` entries named in ``VIEWS`` go to files of their own (see :meth:`view`).
+        """
         self.versions_dir.mkdir(parents=True, exist_ok=True)
         written: list[Path] = []
         try:
@@ -225,6 +242,8 @@ class Publisher:
         report_path = self.versions_dir / REPORT_FILE.format(version=version)
         try:
             if report is not None:
+                views = self._write_views(report, version, written)
+                report = {**{k: v for k, v in report.items() if k not in VIEWS}, "views": views}
                 written.append(report_path)
                 self._write(report_path, json.dumps({"version": version, **report}, indent=1) + "\n")
             written.append(path)
@@ -236,6 +255,39 @@ class Publisher:
             sha256=_digest(text), report_file=report_path.name if report is not None else "", job_id=job_id,
             session_id=session_id, origin=origin, gate_passed=verdict.passed, gate_reasons=verdict.reasons,
         )
+
+    def _write_views(self, report: dict[str, Any], version: int, written: list[Path]) -> dict[str, dict[str, str]]:
+        """Write the report's views, each to its file; their file names and hashes."""
+        stored = {}
+        for key in VIEWS:
+            if key not in report:
+                continue
+            text = json.dumps(report[key], separators=(",", ":"))
+            path = self.versions_dir / VIEW_FILE.format(key=key, version=version)
+            written.append(path)
+            self._write(path, text)
+            stored[key] = {"file": path.name, "sha256": _digest(text)}
+        return stored
+
+    def view(self, version: int, key: str) -> StoredView:
+        """View ``key`` (one of ``VIEWS``) of a stored version, checked against its hash.
+
+        NotFoundError for an unknown version and for one stored without the view (before views
+        existed, or made by a job that has no observations of its own to show).
+        """
+        record = self.store.version(version)
+        entry = (self.report(version).get("views") or {}).get(key) if record.report_file else None
+        if entry is None:
+            raise NotFoundError(f"calibration version {version} has no {VIEWS[key]}: it predates them "
+                                "(or was not made by a calibration job)")
+        path = self.versions_dir / entry["file"]
+        try:
+            text = path.read_text(encoding="utf-8")
+        except OSError as error:
+            raise PublishError(f"{path}: the {key} of version {version} cannot be read: {error}") from error
+        if _digest(text) != entry["sha256"]:
+            raise PublishError(f"{path}: the {key} of version {version} does not match its recorded SHA-256")
+        return StoredView(text, f'"{entry["sha256"][:ETAG_HEX_CHARS]}"')
 
     def load(self, version: int) -> PublishedVersion:
         """A stored version, checked against its recorded hash (cached: files never change)."""

@@ -36,6 +36,7 @@ from calibration.errors import CalibrationError
 from calibration.metrics import ground_truth_errors
 from cameras.errors import CameraError
 from cameras.recording_set import GROUND_TRUTH_FILE, load_ground_truth, open_recording_set
+from service.calibration_views import calibration_views
 from service.extrinsics_document import ExtrinsicsDocument, document_from_result
 from service.pipeline import DEFAULT_METHOD, METHODS, CalibrationRun, run_calibration
 from service.publishing import (
@@ -209,8 +210,12 @@ def _ground_truth_summary(run: CalibrationRun) -> dict[str, Any] | None:
 
 
 def calibration_report(run: CalibrationRun, document: ExtrinsicsDocument) -> dict[str, Any]:
-    """The JSON report of one calibration: cameras, what was left out and why, metrics, time."""
+    """The JSON report of one calibration: cameras, what was left out and why, metrics, time, and
+    the result view's distance histograms and merged cloud (``service.calibration_views``)."""
     result = run.result
+    started = time.perf_counter()
+    views = calibration_views(run.observations, result, run.depth_intrinsics)
+    views_s = time.perf_counter() - started
     return {
         "method": run.method,
         "created_at": document.created_at,
@@ -223,8 +228,9 @@ def calibration_report(run: CalibrationRun, document: ExtrinsicsDocument) -> dic
         "outliers": [{"serial": o.serial, "position": o.position, "reason": o.reason,
                       "distance_mm": o.distance_mm, "angle_deg": o.angle_deg} for o in result.outliers],
         "metrics": document.metrics,
-        "stage_times_s": run.stage_times_s,
+        "stage_times_s": {**run.stage_times_s, "result_views": views_s},
         "ground_truth": _ground_truth_summary(run),
+        **views,
     }
 
 

@@ -52,7 +52,7 @@ export function histogram(camera, edges) {
       height: (height * count) / max, class: "histogram-bar",
     })),
     svg("text", { x: 0, y: height + 12, class: "histogram-axis" }, `${fmt(edges[0] ?? 0, 1)}`),
-    svg("text", { x: width, y: height + 12, class: "histogram-axis", "text-anchor": "end" }, `${fmt(top, 1)} mm`));
+    svg("text", { x: width, y: height + 12, class: "histogram-axis", "text-anchor": "end" }, `${fmt(top, 1)}+ mm`));
   return h("figure", { class: "histogram-figure" }, chart,
     h("figcaption", {}, camera.serial, camera.median_mm !== undefined ? ` · median ${fmt(camera.median_mm, 2)} mm` : ""));
 }
@@ -327,6 +327,7 @@ export class ResultPanel {
       h("p", { class: "hint" }, "Drag (or use the arrow keys) to orbit, scroll or +/− to zoom. Frusta point where each camera looks; "
         + "the small triangle marks the top of its image. Colours follow the verdict.", cloudNote),
       canvas,
+      this.renderCloudLegend(),
       h("div", { class: "view-controls" },
         button("Rotate left", "⟲", () => this.view?.rotate(-Math.PI / 12, 0)),
         button("Rotate right", "⟳", () => this.view?.rotate(Math.PI / 12, 0)),
@@ -336,6 +337,18 @@ export class ResultPanel {
         button("Zoom out", "−", () => this.view?.zoom(1.2)),
         button("Reset view", "Reset", () => this.view?.reset()),
         this.other ? h("label", { class: "inline" }, toggle, ` Show version ${this.compareTo} in grey`) : null));
+  }
+
+  renderCloudLegend() {
+    const cameras = this.cloud?.cameras;
+    if (!Array.isArray(cameras) || !cameras.length) return null;
+    // the cloud is coloured per camera, so a misaligned camera shows as a band of one colour
+    return h("ul", { class: "cloud-legend", id: "cloud-legend", "aria-label": "Cloud colours per camera" },
+      cameras.map((c) => {
+        const swatch = h("span", { class: "swatch", "aria-hidden": "true" });
+        swatch.style.background = `rgb(${c.colour.join(",")})`; // the CSP allows CSSOM styles, not style attributes
+        return h("li", {}, swatch, c.serial);
+      }));
   }
 
   startView() {

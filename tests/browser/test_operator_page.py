@@ -53,8 +53,7 @@ MIN_PREVIEW_HZ = 1.0  # issue 8: every camera's preview refreshes at least once 
 API_P95_BUDGET_MS = 500.0  # a blocked event loop would show here; typical figures are logged
 OVERLOAD_FACTOR = 1.0  # load average above this many times the cores: timing budgets are logged, not judged
 FIRST_LOADS = 2  # the first load is measured this many times (fresh browser each); the best one is judged
-HISTOGRAM_BINS = 12  # of the stand-in histogram route
-CLOUD_POINTS = 8  # of the stand-in cloud route: a cube's corners
+HISTOGRAM_BINS = 30  # bars per camera's histogram (calibration.model_residuals.DEFAULT_BINS)
 STRICT_ENV = "BOOTH_BROWSER_STRICT"  # =1: judge timing budgets however busy the machine is
 
 
@@ -226,6 +225,29 @@ def canvas_drawn(page: Page, selector: str) -> int:
     }""")
 
 
+def cloud_colours(page: Page, selector: str) -> int:
+    """How many of the cloud's per-camera colours (the service's palette) a canvas shows."""
+    return page.eval_on_selector(selector, """async c => {
+      const token = sessionStorage.getItem('booth.token');
+      const version = document.querySelector('#result-title').textContent.match(/Version (\\d+)/)[1];
+      const cloud = await (await fetch(`/api/calibrations/${version}/cloud`,
+        {headers: {Authorization: `Bearer ${token}`}, cache: 'no-store'})).json();
+      const wanted = new Set(cloud.cameras.map(k => k.colour.join(',')));
+      const copy = document.createElement('canvas');  // read a copy: the view's own canvas is read once
+      copy.width = c.width;
+      copy.height = c.height;
+      const g = copy.getContext('2d', {willReadFrequently: true});
+      g.drawImage(c, 0, 0);
+      const data = g.getImageData(0, 0, c.width, c.height).data;
+      const seen = new Set();
+      for (let i = 0; i < data.length; i += 4) {
+        const key = `${data[i]},${data[i + 1]},${data[i + 2]}`;
+        if (data[i + 3] === 255 && wanted.has(key)) seen.add(key);
+      }
+      return seen.size;
+    }""")
+
+
 # ---------------------------------------------------------------------------------------------
 
 
@@ -344,10 +366,18 @@ def test_operator_flow_from_an_empty_session_to_a_published_calibration(
     expect(page.locator("#verdict")).to_be_visible()
     verdicts = page.eval_on_selector_all("#camera-results tbody tr", "rows => rows.map(r => r.className)")
     assert all(v in {"verdict-row-ok", "verdict-row-weak", "verdict-row-failed"} for v in verdicts), verdicts
-    expect(page.locator("#histograms-missing")).to_be_visible()  # the API has no histograms yet
+    # the point-to-model distance histograms (one per camera) and the merged cube cloud, from the service
+    expect(page.locator("#histograms figure")).to_have_count(CAMERAS)
+    expect(page.locator("#histograms-missing")).to_have_count(0)
+    expect(page.locator("#histograms svg").first).to_have_attribute("aria-label", re.compile(r"median \d+\.\d\d mm"))
+    assert page.locator("#histograms rect.histogram-bar").count() == CAMERAS * HISTOGRAM_BINS
+    page.locator("#histograms").scroll_into_view_if_needed()
+    save_screenshot(page, "result-histograms", readme=True)
     page.locator("#pose-view").scroll_into_view_if_needed()
     page.wait_for_timeout(300)
     assert canvas_drawn(page, "#pose-view") > 0, "the 3D view drew nothing"
+    assert cloud_colours(page, "#pose-view") >= CAMERAS, "the 3D view shows no cloud coloured per camera"
+    expect(page.locator("#cloud-legend li")).to_have_count(CAMERAS)
     page.locator("#pose-view").focus()
     before = page.eval_on_selector("#pose-view", "c => c.toDataURL()")
     page.keyboard.press("ArrowLeft")
@@ -451,40 +481,3 @@ def test_a_reader_token_sees_but_cannot_act(main_service: Service, page: Page, p
     assert answer["status"] == 403, "the service let a reader start a session"
     assert page_log.errors == []
 
-
-def test_histograms_and_the_merged_cloud_show_when_the_service_provides_them(
-    main_service: Service, page: Page, page_log: PageLog
-) -> None:
-    """The service has no histogram or cloud route yet: the page's code for them runs against the
-    shape it asks for (see the report), served here by the browser's route interception."""
-    current = main_service.json("/api/health")["current_version"]
-    if current is None:
-        pytest.skip("needs a published version (the operator flow makes them)")
-    document = main_service.json(f"/api/extrinsics/{current}", "reader")
-    status, _, body = main_service.request("/openapi.json")
-    assert status == 200
-    spec = json.loads(body)
-    spec["paths"]["/api/calibrations/{version}/residuals"] = {"get": {}}
-    spec["paths"]["/api/calibrations/{version}/cloud"] = {"get": {}}
-    edges = [0.5 * i for i in range(HISTOGRAM_BINS + 1)]
-    residuals = {"version": current, "bin_edges_mm": edges, "cameras": [
-        {"serial": c["serial"], "row": c["row"], "col": c["col"], "median_mm": 0.8, "p95_mm": 2.1,
-         "counts": [max(0, 40 - 6 * abs(i - 2 - c["col"])) for i in range(HISTOGRAM_BINS)]}
-        for c in document["cameras"]]}
-    centre = [statistics.fmean(c["T_reference_from_camera"][i][3] for c in document["cameras"]) for i in range(3)]
-    positions = [centre[i] + 0.125 * ((k >> i) & 1) for k in range(CLOUD_POINTS) for i in range(3)]
-    cloud = {"frame": "reference", "units": "metres", "positions": positions,
-             "colours": [v for _ in range(CLOUD_POINTS) for v in (40, 160, 60)]}
-    page.route("**/openapi.json", lambda route: route.fulfill(json=spec))
-    page.route("**/api/calibrations/*/residuals", lambda route: route.fulfill(json=residuals))
-    page.route("**/api/calibrations/*/cloud", lambda route: route.fulfill(json=cloud))
-    sign_in(page, main_service, "reader", "#calibration")
-    expect(page.locator("#histograms figure")).to_have_count(len(document["cameras"]))
-    expect(page.locator("#histograms-missing")).to_have_count(0)
-    expect(page.locator("#histograms svg").first).to_have_attribute("aria-label", re.compile("median 0.80 mm"))
-    page.locator("#pose-view").scroll_into_view_if_needed()
-    page.wait_for_timeout(300)
-    assert canvas_drawn(page, "#pose-view") > 0
-    page.locator("#histograms").scroll_into_view_if_needed()
-    save_screenshot(page, "result-histograms")
-    assert page_log.noise() == [], page_log.noise()

@@ -4,6 +4,7 @@ publishes exactly when it should, and records what it did and why."""
 
 from __future__ import annotations
 
+import json
 import shutil
 import warnings
 from collections.abc import Iterator
@@ -209,6 +210,9 @@ def test_a_bumped_camera_is_found_recalibrated_and_published(nights: Nights) -> 
     assert before.camera(BUMPED).rotation_deg > 0.9
     assert after.camera(BUMPED).rotation_deg < 0.5 and after.camera(BUMPED).translation_mm < 8.0
     assert after.max_rotation_deg < 0.5
+    histograms = json.loads(context.publisher.view(2, "residuals").text)
+    assert {c["serial"] for c in histograms["cameras"]} >= {BUMPED} and histograms["bin_edges_mm"]
+    assert json.loads(context.publisher.view(2, "cloud").text)["positions"]
 
 
 def test_what_each_night_did_is_visible_in_the_api(nights: Nights) -> None:
