@@ -246,5 +246,7 @@ def write_bag(path: Path, recording: Recording, extra_streams: Sequence[VideoStr
             _write_stream_description(messages, stream)
         _write_option(messages, "sensor_0", "Depth Units", recording.depth_scale, DEPTH_UNITS_DESCRIPTION)
         _write_frames(messages, streams)
-    finally:
         writer.close()
+    except BaseException:
+        writer.abort()  # close the file even when writing it failed (a full disk): its caller removes it
+        raise

@@ -6,23 +6,35 @@ runs on it as it is::
     <session>/booth.toml                 written once, from the backend's booth
     <session>/h<NN>-c<K>/<serial>.bag    one recording per camera per capture
 
-Each capture of height N takes the next free ``h<NN>-c<K>`` (K one above the highest there).
-Every file is written to a hidden temporary file in its own folder, fsynced, renamed into place
-and the folder fsynced, so a crash leaves a complete file or none (and a stray ``.*.tmp`` that the
-next capture sweeps away). Each camera is written as soon as its burst arrives; a camera that fails
-never costs the others their frames: every failure is gathered into one :class:`CaptureError` keyed
-by serial, raised after everything that could be written was written. A per-camera summary says
-how many frames were kept, the depth fill rate and whether the cube was found (the calibration's
-segmentation, the default) or seen with three faces (its whole cube model, ``SummaryLevel.FACES``:
-at 848 x 480 that alone costs more than the 3 s a 12-camera capture may take).
+A capture is written into a hidden staging folder of the session (``.h<NN>-<token>.incomplete``,
+which recording-set readers skip), every file durably (temp file, fsync, rename, fsync of the
+folder); only when the burst is over is the staging folder renamed to the next free
+``h<NN>-c<K>`` (K one above the highest there) and the session folder fsynced. So a reader, and a
+crash, sees a capture whole or not at all; what an interrupted capture leaves is hidden and swept
+by the next capture or by :func:`recover_session` at start-up, which also removes position
+folders the service never recorded. Each camera is written as soon as its burst arrives; a
+camera that fails never costs the others their frames: every failure is gathered into one
+:class:`CaptureError` keyed by serial, raised after everything that could be written was written.
+
+A full disk is different: a capture is refused before it starts when the data folder's disk has
+less free space than the capture's estimated size plus ``min_free_bytes``, and a write that runs
+out of space (ENOSPC, EDQUOT) abandons the whole capture, removing what it wrote; both raise
+:class:`CaptureStorageError`.
+
+A per-camera summary says how many frames were kept, the depth fill rate and whether the cube was
+found (the calibration's segmentation, the default) or seen with three faces (its whole cube model,
+``SummaryLevel.FACES``: at 848 x 480 that alone costs more than the 3 s a 12-camera capture may take).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import errno
 import os
 import re
+import shutil
 import time
+import uuid
 from collections.abc import Callable, Iterable
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
@@ -43,7 +55,30 @@ from cameras.interface import CameraBackend, CameraResult, capture_settings, reg
 from cameras.recording import Recording
 
 TEMP_SUFFIX = ".tmp"  # recording sets ignore anything but .bag/.db3, so a stray temp file is harmless
+INCOMPLETE_SUFFIX = ".incomplete"  # hidden folders of a capture being written or being removed
+POSITION_NAME = re.compile(r"h\d+-c\d+")
 STORE_WORKERS = 2  # writer threads: lz4, fsync, OpenCV and Open3D release the GIL
+OUT_OF_SPACE = (errno.ENOSPC, errno.EDQUOT)  # a write failing with these fails the whole capture
+DEPTH_BYTES_PER_PIXEL = 2  # z16
+COLOR_BYTES_PER_PIXEL = 3  # rgb8
+RECORDING_OVERHEAD_BYTES = 256 * 1024  # a bag's device, stream and index records beside its frames
+
+
+class CaptureStorageError(CameraError):
+    """Raised when a capture is refused because the data folder's disk has too little free space,
+    or abandoned because a write ran out of space (ENOSPC, EDQUOT). ``folder`` is where the capture
+    was to be written, ``free_bytes`` the space left there and ``needed_bytes`` what the capture
+    needs (None when a write failed); the message also names the camera and file of a failed write."""
+
+    def __init__(self, message: str, folder: Path, free_bytes: int, needed_bytes: int | None = None) -> None:
+        super().__init__(message, folder, free_bytes, needed_bytes)
+        self.message = message
+        self.folder = folder
+        self.free_bytes = free_bytes
+        self.needed_bytes = needed_bytes
+
+    def __str__(self) -> str:
+        return self.message
 
 
 class SummaryLevel(StrEnum):
@@ -134,11 +169,39 @@ def write_recording_durably(path: Path, recording: Recording) -> None:
 
 
 def sweep_temp_files(session: Path) -> list[Path]:
-    """Remove the temp files an interrupted capture left in a session; returns what was removed."""
+    """Remove what interrupted captures left in a session (temp files, hidden staging folders);
+    returns what was removed."""
     stray = [p for p in session.glob(f"*/.*{TEMP_SUFFIX}")] + list(session.glob(f".*{TEMP_SUFFIX}"))
     for path in stray:
         path.unlink(missing_ok=True)
-    return stray
+    folders = [p for p in session.glob(f".*{INCOMPLETE_SUFFIX}") if p.is_dir()]
+    for folder in folders:
+        shutil.rmtree(folder, ignore_errors=True)
+    if stray or folders:
+        fsync_folder(session)
+    return stray + folders
+
+
+def discard_position(folder: Path) -> None:
+    """Remove a position folder atomically for readers: hide it by rename, then delete it."""
+    hidden = folder.with_name(f".{folder.name}-{uuid.uuid4().hex[:8]}{INCOMPLETE_SUFFIX}")
+    os.rename(folder, hidden)
+    fsync_folder(folder.parent)
+    shutil.rmtree(hidden)
+
+
+def recover_session(session: Path, recorded: Iterable[str]) -> list[Path]:
+    """Start-up: sweep what interrupted captures left and discard position folders that are not in
+    ``recorded`` (a crash came between placing them and recording them). Returns what was removed."""
+    if not session.is_dir():
+        return []
+    removed = sweep_temp_files(session)
+    keep = set(recorded)
+    for folder in sorted(session.iterdir()):
+        if folder.is_dir() and POSITION_NAME.fullmatch(folder.name) and folder.name not in keep:
+            discard_position(folder)
+            removed.append(folder)
+    return removed
 
 
 def next_position(session: Path, height: int) -> str:
@@ -148,16 +211,61 @@ def next_position(session: Path, height: int) -> str:
     return f"h{height:02d}-c{max(taken, default=0) + 1}"
 
 
-def reserve_position(session: Path, height: int) -> Path:
-    """Create the folder of the next free position of ``height`` (race-free: mkdir is exclusive)."""
+def place_position(staging: Path, session: Path, height: int) -> Path:
+    """Rename a complete staging folder to the next free position of ``height`` and fsync the
+    session: the capture appears whole, at once."""
     while True:
         folder = session / next_position(session, height)
         try:
-            folder.mkdir()
-        except FileExistsError:
-            continue  # another capture took it between listing and mkdir
+            os.rename(staging, folder)
+        except OSError as error:
+            if error.errno in (errno.EEXIST, errno.ENOTEMPTY):
+                continue  # another capture took the name between listing and rename
+            raise
         fsync_folder(session)
         return folder
+
+
+# --------------------------------------------------------------------------------------------
+# Free space
+
+
+def estimated_capture_bytes(booth: BoothConfig, frames: int) -> int:
+    """An upper bound of a capture's size on disk: every booth camera's ``frames`` uncompressed depth
+    and colour frames at the booth's stream profile, plus each file's own records."""
+    profile = capture_settings(booth).profile
+    frame_bytes = (profile.depth_width * profile.depth_height * DEPTH_BYTES_PER_PIXEL
+                   + profile.color_width * profile.color_height * COLOR_BYTES_PER_PIXEL)
+    return len(booth.serials) * (frames * frame_bytes + RECORDING_OVERHEAD_BYTES)
+
+
+def free_bytes(folder: Path) -> int:
+    """Free space (bytes, for this user) on the disk of ``folder`` or of its nearest existing parent."""
+    existing = Path(folder).absolute()
+    while not existing.exists():
+        existing = existing.parent
+    return shutil.disk_usage(existing).free
+
+
+def check_free_space(folder: Path, needed_bytes: int) -> None:
+    """CaptureStorageError when the disk of ``folder`` has less than ``needed_bytes`` free."""
+    free = free_bytes(folder)
+    if free < needed_bytes:
+        raise CaptureStorageError(
+            f"capture refused: the disk of {folder} has {free} bytes free, a capture needs {needed_bytes} "
+            f"({free / 2**20:.1f} MiB free, {needed_bytes / 2**20:.1f} MiB needed); free space on it first",
+            Path(folder), free, needed_bytes,
+        )
+
+
+def out_of_space(error: BaseException) -> bool:
+    """Whether ``error`` (or what it was raised from) is a write failing for lack of space."""
+    chain: list[BaseException] = []
+    cause: BaseException | None = error
+    while cause is not None and all(cause is not earlier for earlier in chain):
+        chain.append(cause)
+        cause = cause.__cause__ or cause.__context__
+    return any(isinstance(link, OSError) and link.errno in OUT_OF_SPACE for link in chain)
 
 
 def ensure_session(session: Path, booth: BoothConfig) -> None:
@@ -226,7 +334,8 @@ class CaptureManager:
     """Captures cube positions from ``backend`` into the session folder ``session``.
 
     ``frames`` is the burst length (default: booth.toml ``[capture] frames``); ``summary`` how much
-    of the feature extraction runs per camera; ``feature_params`` its thresholds.
+    of the feature extraction runs per camera; ``feature_params`` its thresholds; ``min_free_bytes``
+    the free space the disk must keep beyond a capture's estimated size for the capture to start.
     """
 
     def __init__(
@@ -237,6 +346,7 @@ class CaptureManager:
         summary: SummaryLevel = SummaryLevel.SEGMENTATION,
         feature_params: FeatureParams | None = None,
         clock: Callable[[], float] = time.perf_counter,
+        min_free_bytes: int = 0,
     ) -> None:
         self._backend = register_backend(backend)
         self._session = Path(session)
@@ -244,6 +354,7 @@ class CaptureManager:
         self._summary = SummaryLevel(summary)
         self._params = feature_params or FeatureParams()
         self._clock = clock
+        self._min_free_bytes = min_free_bytes
 
     @property
     def session(self) -> Path:
@@ -252,18 +363,36 @@ class CaptureManager:
     def capture(self, height: int, frames: int | None = None) -> PositionCapture:
         """Capture height ``height`` on every booth camera, ``frames`` frames each, into the next
         free position folder. Raises CaptureError (holding the PositionCapture as ``result``) when
-        any camera failed, after the others were written; CameraError when no camera could start."""
+        any camera failed, after the others were written; CameraError when no camera could start;
+        CaptureStorageError, with nothing of this capture left on disk, when the disk is (nearly) full."""
         started = self._clock()
         booth = self._backend.booth
-        ensure_session(self._session, booth)
-        sweep_temp_files(self._session)
-        burst = self._backend.capture(height, frames or self._frames, booth.serials)
-        folder = reserve_position(self._session, height)
-        summaries, failures = self._write_all(burst.results, folder, booth)
-        if not any(summary.path is not None for summary in summaries.values()):
-            folder.rmdir()  # nothing written: the name stays free for the retry
-            fsync_folder(self._session)
-        ordered = tuple(summaries[serial] for serial in booth.serials)
+        burst_frames = frames or self._frames
+        check_free_space(self._session, estimated_capture_bytes(booth, burst_frames) + self._min_free_bytes)
+        try:
+            ensure_session(self._session, booth)
+            sweep_temp_files(self._session)
+        except OSError as error:
+            if out_of_space(error):
+                raise self._storage_error(f"preparing session {self._session} failed: {error}") from error
+            raise
+        burst = self._backend.capture(height, burst_frames, booth.serials)
+        staging = self._session / f".h{height:02d}-{uuid.uuid4().hex[:8]}{INCOMPLETE_SUFFIX}"
+        try:
+            staging.mkdir()
+            summaries, failures = self._write_all(burst.results, staging, booth)
+            if not any(summary.path is not None for summary in summaries.values()):
+                shutil.rmtree(staging)  # nothing written: the position's name stays free for the retry
+                folder = self._session / next_position(self._session, height)
+            else:
+                folder = place_position(staging, self._session, height)
+        except BaseException as error:
+            shutil.rmtree(staging, ignore_errors=True)  # nothing of an abandoned capture is kept
+            if isinstance(error, OSError) and out_of_space(error):
+                raise self._storage_error(f"capture of height {height}: writing into {staging} failed: {error}") \
+                    from error
+            raise
+        ordered = tuple(_moved(summaries[serial], folder) for serial in booth.serials)
         result = PositionCapture(self._session, folder.name, height, burst.source, ordered, self._clock() - started)
         if failures:
             raise CaptureError(
@@ -273,16 +402,27 @@ class CaptureManager:
             )
         return result
 
+    def _storage_error(self, message: str) -> CaptureStorageError:
+        return CaptureStorageError(f"{message}; the capture was abandoned and nothing of it kept",
+                                   self._session, free_bytes(self._session))
+
     def _write_all(
         self, results: Iterable[CameraResult], folder: Path, booth: BoothConfig
     ) -> tuple[dict[str, CameraSummary], dict[str, Exception]]:
+        """Write each camera's burst into ``folder``; the summaries and the failures by serial.
+        Raises CaptureStorageError (after draining the burst) when a write ran out of space."""
         summaries: dict[str, CameraSummary] = {}
         failures: dict[str, Exception] = {}
         stored: dict[str, Future[CameraSummary]] = {}
+        full: list[CaptureStorageError] = []
 
         def fail(serial: str, error: Exception) -> None:
             failures[serial] = error
             summaries[serial] = CameraSummary(serial, None, error=str(error))
+
+        def disk_full() -> bool:
+            return bool(full) or any(f.done() and isinstance(f.exception(), CaptureStorageError)
+                                     for f in stored.values())
 
         # writes and cube checks run on threads while the backend delivers the next cameras
         with ThreadPoolExecutor(max_workers=STORE_WORKERS) as pool:
@@ -292,6 +432,8 @@ class CaptureManager:
                         continue  # only booth cameras, once each
                     if result.error is not None:
                         fail(result.serial, result.error)
+                    elif disk_full():
+                        continue  # the capture is lost: the rest of the burst is drained, not written
                     else:
                         assert result.recording is not None  # a result without an error holds a recording
                         stored[result.serial] = pool.submit(
@@ -306,18 +448,30 @@ class CaptureManager:
                     summaries[serial] = future.result()
                 except CameraDeviceError as error:
                     fail(serial, error)
+                except CaptureStorageError as error:
+                    full.append(error)
+        if full:
+            raise full[0]
         for serial in booth.serials:
             if serial not in summaries:
                 fail(serial, CameraDeviceError(serial, "the backend returned no result for this camera"))
         return summaries, failures
 
     def _store(self, serial: str, recording: Recording, folder: Path, edge_m: float) -> CameraSummary:
-        """Write one camera's burst durably, then summarise it; raises CameraDeviceError if the write fails."""
+        """Write one camera's burst durably, then summarise it; raises CameraDeviceError if the write
+        fails, CaptureStorageError if it ran out of space."""
         path = folder / f"{serial}.bag"
         if recording.serial != serial:
             raise CameraDeviceError(serial, f"the burst was recorded by camera {recording.serial}")
         try:
             write_recording_durably(path, recording)
         except (RecordingError, OSError) as error:
-            raise CameraDeviceError(serial, f"writing {folder.name}/{path.name} failed: {error}") from error
+            if out_of_space(error):
+                raise self._storage_error(f"camera {serial}: writing {path} failed: {error}") from error
+            raise CameraDeviceError(serial, f"writing {path.name} failed: {error}") from error
         return _advisory_summary(recording, path, folder.name, self._summary, self._params, edge_m)
+
+
+def _moved(summary: CameraSummary, folder: Path) -> CameraSummary:
+    """A summary whose file was written in the staging folder, pointing into the placed ``folder``."""
+    return summary if summary.path is None else _with(summary, path=folder / summary.path.name)

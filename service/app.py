@@ -14,7 +14,9 @@ import gc
 import hashlib
 import json
 import logging
+import sqlite3
 import threading
+import uuid
 from collections.abc import AsyncIterator, Callable, Iterator, Mapping, Sequence
 from contextlib import asynccontextmanager
 from dataclasses import dataclass, field
@@ -39,7 +41,17 @@ from calibration.observation import CubeObservation
 from calibration.rgbd import RGBDFrame
 from calibration.transforms import apply_transform
 from cameras.booth_config import load_booth_config
-from cameras.capture import CameraSummary, CaptureManager, PositionCapture, SummaryLevel, ensure_session
+from cameras.capture import (
+    CameraSummary,
+    CaptureManager,
+    CaptureStorageError,
+    PositionCapture,
+    SummaryLevel,
+    discard_position,
+    ensure_session,
+    free_bytes,
+    recover_session,
+)
 from cameras.errors import CameraError, CaptureError
 from cameras.interface import Burst, CameraBackend, CameraHealth, CameraResult, register_backend
 from cameras.playback_backend import captures_by_height
@@ -75,12 +87,17 @@ MASK_ALPHA = 0.45  # how strongly the mask tints the colour image
 MASK_SPLAT_PX = 5  # depth-pixel mask points are dilated this much in the colour image
 LIVE_PREVIEW_HEIGHT = 0  # the live booth ignores the height of a capture
 PREVIEW_FRAMES = 1
+PREVIEW_WAIT_S = 2.0  # a live preview waits this long for another camera's preview before showing the last frame
+PREVIEW_RETRY_AFTER_S = 1  # Retry-After of a preview refused while the cameras are busy
+PREVIEW_DRAIN_S = 30.0  # a capture waits this long for the live preview in flight (bounded by its own timeouts)
+INTERRUPTED_CAPTURE = "interrupted: the service stopped during this capture (found at start-up)"
+EVENT_BATCH = 500  # events read per query when start-up looks for captures without an end
 EXTRINSICS_PATH = "/api/extrinsics"
 WEB_DIR = Path(__file__).resolve().parents[1] / "web"  # the operator page, served at / when present
 
 
 class CaptureBusyError(ConflictError):
-    """Raised when a capture (or live preview) is requested while another capture is running; names it."""
+    """Raised when a capture is requested while another capture is running; names it."""
 
 
 class CaptureFailedError(ServiceError):
@@ -95,6 +112,15 @@ class NoFrameError(NotFoundError):
     """Raised when a preview is asked of a simulated camera that has not been captured yet."""
 
 
+class PreviewBusyError(ServiceError):
+    """Raised when a live preview cannot use the cameras now (a capture, or another camera's preview,
+    is running) and the camera has no earlier frame to show; ``retry_after_s`` says when to ask again."""
+
+    def __init__(self, message: str, retry_after_s: int) -> None:
+        super().__init__(message)
+        self.retry_after_s = retry_after_s
+
+
 # Every domain error and the HTTP status it becomes: the one table.
 ERROR_STATUS: dict[type[Exception], int] = {
     AuthenticationError: 401,
@@ -107,7 +133,9 @@ ERROR_STATUS: dict[type[Exception], int] = {
     IdempotencyMismatchError: 422,
     UnknownMethodError: 422,
     CaptureFailedError: 503,
+    PreviewBusyError: 503,
     CameraError: 503,
+    CaptureStorageError: 507,
     PublishError: 500,
     StoreError: 500,
 }
@@ -263,16 +291,75 @@ def _request_hash(body: Mapping[str, Any]) -> str:
     return hashlib.sha256(json.dumps(body, sort_keys=True).encode("utf-8")).hexdigest()
 
 
-class CaptureDesk:
-    """Sessions and captures: one capture at a time, durable files, rows, events, idempotency."""
+class CameraGate:
+    """Who may use the cameras: one capture at a time, live previews one at a time, captures first.
 
-    def __init__(self, store: Store, backend: PreviewTap, sessions_dir: Path, feature_params: FeatureParams) -> None:
+    A second capture is refused (CaptureBusyError naming the running one); a capture never is for a
+    preview: it waits for the one preview in flight to end, and no preview starts while it runs or
+    waits. A preview that cannot have the cameras within its wait gets ``False`` (show the last frame).
+    """
+
+    def __init__(self) -> None:
+        self._condition = threading.Condition()
+        self._capture = ""  # what is capturing (or waiting to), "" when nothing
+        self._preview = ""  # the camera being previewed, "" when none
+
+    @property
+    def capturing(self) -> str:
+        with self._condition:
+            return self._capture
+
+    @contextlib.contextmanager
+    def capture(self, what: str) -> Iterator[None]:
+        with self._condition:
+            if self._capture:
+                raise CaptureBusyError(f"{self._capture} is running; try again when it has finished")
+            self._capture = what
+            if not self._condition.wait_for(lambda: not self._preview, timeout=PREVIEW_DRAIN_S):
+                self._capture = ""
+                self._condition.notify_all()
+                raise CaptureFailedError(f"{what}: the live preview of camera {self._preview} did not end within "
+                                         f"{PREVIEW_DRAIN_S:g} s; the camera process may be hung")
+        try:
+            yield
+        finally:
+            with self._condition:
+                self._capture = ""
+                self._condition.notify_all()
+
+    @contextlib.contextmanager
+    def preview(self, serial: str) -> Iterator[bool]:
+        with self._condition:
+            free = self._condition.wait_for(lambda: self._capture or not self._preview, timeout=PREVIEW_WAIT_S)
+            granted = bool(free) and not self._capture
+            if granted:
+                self._preview = serial
+        try:
+            yield granted
+        finally:
+            if granted:
+                with self._condition:
+                    self._preview = ""
+                    self._condition.notify_all()
+
+
+class CaptureDesk:
+    """Sessions and captures: one capture at a time, durable files, rows, events, idempotency.
+
+    Every capture that starts emits a ``capture`` event ``running`` and exactly one end event with
+    the same ``capture_id``: ``done`` (recorded in the same transaction as the position) or
+    ``failed`` with the error; one a crash cut off is ended by :meth:`recover` at start-up.
+    ``min_free_bytes`` is the free space a capture must leave on the data folder's disk.
+    """
+
+    def __init__(self, store: Store, backend: PreviewTap, sessions_dir: Path, feature_params: FeatureParams,
+                 min_free_bytes: int = 0) -> None:
         self.store = store
         self.backend = backend
         self.sessions_dir = Path(sessions_dir)
         self.feature_params = feature_params
-        self._lock = threading.Lock()
-        self._running = ""
+        self.min_free_bytes = min_free_bytes
+        self._gate = CameraGate()
         # the rendered preview of each camera's latest frame, in memory only: segmenting and fitting
         # the cube again for every refresh of an unchanged frame is what slowed the page's first load
         self._previews: dict[str, tuple[RGBDFrame, Preview]] = {}
@@ -287,47 +374,91 @@ class CaptureDesk:
         self.store.add_event("session", {"session_id": session.id, "kind": kind})
         return session
 
-    @contextlib.contextmanager
-    def _exclusive(self, what: str) -> Iterator[None]:
-        if not self._lock.acquire(blocking=False):
-            raise CaptureBusyError(f"{self._running} is running; try again when it has finished")
-        self._running = what
-        try:
-            yield
-        finally:
-            self._running = ""
-            self._lock.release()
-
     def capture(self, session_id: int, height: int) -> dict[str, Any]:
         """Capture height ``height`` on every camera into the session; the per-camera summary."""
         session = self.store.session(session_id)
         folder = self.sessions_dir / session.folder
-        with self._exclusive(f"a capture of height {height} for session {session_id}"):
-            self.store.add_event("capture", {"session_id": session_id, "height": height, "status": "running"})
-            result = self._capture(folder, height)
-            cameras = [summary_dict(summary, folder) for summary in result.cameras]
-            if not result.written:
-                errors = "; ".join(f"{c['serial']}: {c['error']}" for c in cameras if c["error"])
-                raise CaptureFailedError(f"capture of height {height}: no camera delivered frames ({errors})")
+        with self._gate.capture(f"a capture of height {height} for session {session_id}"):
+            capture_id = uuid.uuid4().hex
+            try:
+                self.store.add_event("capture", {"session_id": session_id, "height": height, "status": "running",
+                                                 "capture_id": capture_id})
+            except sqlite3.Error as error:
+                if error.sqlite_errorcode == sqlite3.SQLITE_FULL:
+                    raise self._database_full(height, error, "nothing was captured") from error
+                raise
+            try:
+                return self._record(session_id, folder, height, capture_id)
+            except Exception as error:
+                with contextlib.suppress(sqlite3.Error):  # a full database: start-up recovery ends it instead
+                    self.store.add_event("capture", {"session_id": session_id, "height": height, "status": "failed",
+                                                     "capture_id": capture_id, "error": str(error)})
+                raise
+
+    def _record(self, session_id: int, folder: Path, height: int, capture_id: str) -> dict[str, Any]:
+        result = self._capture(folder, height)
+        cameras = [summary_dict(summary, folder) for summary in result.cameras]
+        if not result.written:
+            errors = "; ".join(f"{c['serial']}: {c['error']}" for c in cameras if c["error"])
+            raise CaptureFailedError(f"capture of height {height}: no camera delivered frames ({errors})")
+        done = {"session_id": session_id, "position": result.position, "height": height, "status": "done",
+                "capture_id": capture_id, "written": len(result.written), "failed": list(result.failed)}
+        try:
             position = self.store.add_position(session_id, result.position, height,
-                                               int(result.position.rsplit("-c", 1)[1]), cameras)
-            body = {"position": position.name, "height": height, "source": result.source,
-                    "elapsed_s": result.elapsed_s, "cameras": cameras}
-            self.store.add_event("capture", {"session_id": session_id, "position": position.name,
-                                             "status": "done", "written": len(result.written),
-                                             "failed": list(result.failed)})
-            return body
+                                               int(result.position.rsplit("-c", 1)[1]), cameras, event=done)
+        except Exception as error:
+            discard_position(folder / result.position)  # files the store does not know are no capture
+            if isinstance(error, sqlite3.Error) and error.sqlite_errorcode == sqlite3.SQLITE_FULL:
+                raise self._database_full(height, error, "the capture's files were removed") from error
+            raise
+        return {"position": position.name, "height": height, "source": result.source,
+                "elapsed_s": result.elapsed_s, "cameras": cameras}
+
+    def _database_full(self, height: int, error: sqlite3.Error, outcome: str) -> CaptureStorageError:
+        return CaptureStorageError(f"capture of height {height}: the database {self.store.path} is full ({error}); "
+                                   f"{outcome}", self.store.path.parent, free_bytes(self.store.path.parent))
 
     def _capture(self, folder: Path, height: int) -> PositionCapture:
-        manager = CaptureManager(self.backend, folder, summary=SummaryLevel.FACES, feature_params=self.feature_params)
+        manager = CaptureManager(self.backend, folder, summary=SummaryLevel.FACES, feature_params=self.feature_params,
+                                 min_free_bytes=self.min_free_bytes)
         try:
             return manager.capture(height)
         except CaptureError as error:
             if isinstance(error.result, PositionCapture):
                 return error.result  # some cameras failed: the summary says which and why
             raise CaptureFailedError(str(error)) from error
+        except CaptureStorageError:
+            raise
         except CameraError as error:
             raise CaptureFailedError(str(error)) from error
+
+    def recover(self) -> list[Path]:
+        """Start-up: sweep what interrupted captures left in every session, discard position folders
+        the store never recorded, and end every capture a crash left without an end event.
+        Returns the paths removed."""
+        removed = []
+        for session in self.store.sessions():
+            recorded = [position.name for position in self.store.positions(session.id)]
+            removed += recover_session(self.sessions_dir / session.folder, recorded)
+        started: dict[str, dict[str, Any]] = {}
+        ended: set[str] = set()
+        after = 0
+        while events := self.store.events_after(after, EVENT_BATCH):
+            for event in events:
+                capture_id = event.data.get("capture_id") if event.kind == "capture" else None
+                if capture_id is None:
+                    continue
+                if event.data.get("status") == "running":
+                    started[capture_id] = event.data
+                else:
+                    ended.add(capture_id)
+            after = events[-1].id
+        for capture_id, data in started.items():
+            if capture_id not in ended:
+                self.store.add_event("capture", {"session_id": data.get("session_id"), "height": data.get("height"),
+                                                 "status": "failed", "capture_id": capture_id,
+                                                 "error": INTERRUPTED_CAPTURE})
+        return removed
 
     def capture_once(self, session_id: int, height: int, key: str | None) -> dict[str, Any]:
         """``capture`` honouring an Idempotency-Key: a repeat returns the first response."""
@@ -344,7 +475,8 @@ class CaptureDesk:
         return body
 
     def preview(self, serial: str) -> Preview:
-        """The camera's preview: a fresh frame on the live booth, the last captured one otherwise."""
+        """The camera's preview: a fresh frame on the live booth (the last one while the cameras are
+        busy capturing), the last captured one otherwise."""
         booth = self.backend.booth
         if serial not in booth.serials:
             raise NotFoundError(f"camera {serial} is not in this booth")
@@ -362,11 +494,20 @@ class CaptureDesk:
         return preview
 
     def _live_frame(self, serial: str) -> RGBDFrame | None:
-        with self._exclusive(f"a preview of camera {serial}"):
-            for result in self.backend.capture(LIVE_PREVIEW_HEIGHT, PREVIEW_FRAMES, [serial]).results:
-                if result.error is not None:
-                    raise CaptureFailedError(str(result.error))
-        return self.backend.latest(serial)
+        """A fresh frame of ``serial``, or, while a capture or another preview holds the cameras, its
+        last frame; PreviewBusyError when it has none yet."""
+        with self._gate.preview(serial) as granted:
+            if granted:
+                for result in self.backend.capture(LIVE_PREVIEW_HEIGHT, PREVIEW_FRAMES, [serial]).results:
+                    if result.error is not None:
+                        raise CaptureFailedError(str(result.error))
+                return self.backend.latest(serial)
+        last = self.backend.latest(serial)
+        if last is None:
+            busy = self._gate.capturing or "another camera's preview"
+            raise PreviewBusyError(f"camera {serial}: {busy} is using the cameras and this camera has no earlier "
+                                   f"frame; try again in {PREVIEW_RETRY_AFTER_S} s", PREVIEW_RETRY_AFTER_S)
+        return last
 
 
 # --------------------------------------------------------------------------------------------
@@ -422,7 +563,7 @@ def build_context(settings: Settings, backend: CameraBackend | None = None) -> S
                     {JobKind.CALIBRATE: CalibrateHandler(), JobKind.NIGHTLY: NightlyHandler()})
     tap = PreviewTap(backend if backend is not None else open_backend(settings))
     params = FeatureParams(segmentation=segmentation_params(tap.booth))
-    desk = CaptureDesk(store, tap, settings.sessions_dir, params)
+    desk = CaptureDesk(store, tap, settings.sessions_dir, params, settings.min_free_bytes)
     schedule = parse_cron(settings.nightly_cron) if settings.nightly_cron else None
     secret = settings.admin_token.get_secret_value().strip() if settings.admin_token else ""
     return ServiceContext(settings, store, publisher, worker, desk, tap, schedule,
@@ -440,8 +581,10 @@ def check_credentials(context: ServiceContext) -> None:
 
 
 def recover(context: ServiceContext) -> None:
-    """Start-up: jobs and nights a crash left running are failed with the reason; old events pruned."""
+    """Start-up: jobs, captures and nights a crash left running are failed with the reason (and what an
+    interrupted capture wrote is removed); old events pruned."""
     context.worker.recover()
+    context.desk.recover()
     context.store.fail_running_nights("interrupted: the service stopped during this nightly run")
     context.store.prune_events()
 
@@ -468,7 +611,12 @@ def _status_of(error: Exception) -> int:
 async def _domain_error(request: Request, error: Exception) -> JSONResponse:
     status = _status_of(error)
     headers = {"WWW-Authenticate": "Bearer"} if status == HTTPStatus.UNAUTHORIZED else None
-    return problem(status, str(error), request.url.path, headers)
+    extra = None
+    if isinstance(error, PreviewBusyError):
+        headers = {"Retry-After": str(error.retry_after_s)}
+    if isinstance(error, CaptureStorageError):
+        extra = {"folder": str(error.folder), "free_bytes": error.free_bytes, "needed_bytes": error.needed_bytes}
+    return problem(status, str(error), request.url.path, headers, extra)
 
 
 async def _http_error(request: Request, error: Exception) -> JSONResponse:

@@ -334,7 +334,8 @@ class Store:
         try:
             yield connection
         except BaseException:
-            connection.execute("ROLLBACK")
+            if connection.in_transaction:  # SQLite rolls back by itself after some errors (a full disk)
+                connection.execute("ROLLBACK")
             raise
         connection.execute("COMMIT")
 
@@ -409,8 +410,9 @@ class Store:
         return int(row[0]) + 1
 
     def add_position(self, session_id: int, name: str, height: int, capture: int,
-                     cameras: list[dict[str, Any]]) -> PositionRecord:
-        """Record a captured position and its per-camera summaries (each with ``serial`` and ``ok``)."""
+                     cameras: list[dict[str, Any]], event: dict[str, Any] | None = None) -> PositionRecord:
+        """Record a captured position and its per-camera summaries (each with ``serial`` and ``ok``),
+        and with ``event`` the ``capture`` event that says so, in the same transaction."""
         with self.transaction() as connection:
             cursor = connection.execute(
                 "INSERT INTO positions (session_id, name, height, capture, created_at) VALUES (?, ?, ?, ?, ?)",
@@ -421,6 +423,8 @@ class Store:
                 "INSERT INTO captures (position_id, serial, ok, summary) VALUES (?, ?, ?, ?)",
                 [(position_id, c["serial"], int(bool(c.get("ok", True))), json.dumps(c)) for c in cameras],
             )
+            if event is not None:
+                self.add_event("capture", event, connection)
         return self.positions(session_id, name)[0]
 
     def positions(self, session_id: int, name: str | None = None) -> list[PositionRecord]:

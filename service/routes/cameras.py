@@ -5,9 +5,9 @@ from __future__ import annotations
 from fastapi import APIRouter, Response
 
 from service.deps import ContextDep, DeskDep, OperatorDep
-from service.schemas import CameraOut, Page
+from service.schemas import READ_ERRORS, CameraOut, Page, problem_responses
 
-router = APIRouter(prefix="/api/cameras", tags=["cameras"])
+router = APIRouter(prefix="/api/cameras", tags=["cameras"], responses=READ_ERRORS)
 NO_STORE = {"Cache-Control": "no-store", "Pragma": "no-cache"}  # previews are private: never cached
 
 
@@ -23,12 +23,13 @@ def list_cameras(_: OperatorDep, context: ContextDep) -> Page[CameraOut]:
     return Page.of(cameras)
 
 
-PREVIEW_RESPONSES = {200: {"content": {"image/jpeg": {}},
-                           "description": "colour with the cube mask drawn; X-Three-Faces: whether 3 faces are seen"}}
-
-
-PREVIEW_RESPONSES = {200: {"content": {"image/jpeg": {}},
-                           "description": "colour with the cube mask drawn; X-Three-Faces: whether 3 faces are seen"}}
+PREVIEW_RESPONSES = {
+    **problem_responses(404),
+    200: {"content": {"image/jpeg": {}},
+          "description": "colour with the cube mask drawn; X-Three-Faces: whether 3 faces are seen (while a capture "
+                         "runs on the live booth: the camera's last frame)"},
+    503: {"description": "the live booth's cameras are busy and this camera has no earlier frame; see Retry-After"},
+}
 
 
 @router.get("/{serial}/preview", response_class=Response, responses=PREVIEW_RESPONSES)

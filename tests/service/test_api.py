@@ -3,8 +3,10 @@ fetch, roll back; idempotent captures, one capture at a time, private previews, 
 
 from __future__ import annotations
 
+import json
 import shutil
 import threading
+import time
 import warnings
 from collections.abc import Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
@@ -17,11 +19,13 @@ import pytest
 
 from calibration.metrics import ground_truth_errors
 from calibration.transforms import make_transform
-from cameras.interface import Burst, StreamProfile
+from cameras.booth_config import load_booth_config
+from cameras.interface import Burst, CameraResult, Fault, FaultKind, StreamProfile
+from cameras.playback import read_recording
 from cameras.playback_backend import PlaybackBackend
 from cameras.recording_set import load_ground_truth
 from cameras.synth import synthesize
-from service.app import create_app
+from service.app import LIVE_PREVIEW_HEIGHT, create_app
 from service.auth import create_token
 from service.extrinsics_document import ExtrinsicsDocument
 from service.publishing import GateVerdict
@@ -38,6 +42,8 @@ HEIGHTS, CAPTURES_PER_HEIGHT = (1, 2, 3, 4), 2  # the quick booth's protocol
 MAX_ROTATION_DEG, MAX_TRANSLATION_MM = 0.3, 3.0  # the global method on the quick booth (issue 5: 0.05 / 1.1)
 CALIBRATED_CACHE = "quick-calibrated-service"  # this module's data folder once calibrated, for test_nightly
 GATE_WAIT_S = 30.0  # bounded wait for the held capture in the concurrency test
+MAX_MEDIAN_DISTANCE_MM = 3.0  # point-to-model median per camera (about 0.7 mm: depth noise)
+MAX_CLOUD_POINTS = 30_000  # the merged cloud is subsampled to a bounded size
 
 
 def quick_recordings(tmp_path_factory: pytest.TempPathFactory) -> Path:
@@ -290,3 +296,143 @@ def test_two_simultaneous_captures_one_runs_the_other_gets_409_naming_it(
     assert first_response.status_code == 201 and first_response.json()["position"] == "h01-c1"
     assert second.status_code == 409
     assert second.json()["detail"].startswith(f"a capture of height 1 for session {session} is running")
+
+
+def test_the_result_views_histograms_and_cloud_come_with_the_version(booth: Booth) -> None:
+    document = booth.client.get("/api/extrinsics/1", headers=booth.reader).json()
+    residuals = booth.client.get("/api/calibrations/1/residuals", headers=booth.reader)
+    cloud = booth.client.get("/api/calibrations/1/cloud", headers=booth.reader)
+    report = booth.client.get("/api/calibrations/1/report", headers=booth.reader).json()
+
+    assert residuals.status_code == 200 and cloud.status_code == 200
+    edges = residuals.json()["bin_edges_mm"]
+    cameras = residuals.json()["cameras"]
+    assert edges[0] == 0.0 and np.all(np.diff(edges) > 0)
+    assert [c["serial"] for c in cameras] == [c["serial"] for c in document["cameras"]]  # every calibrated camera
+    for camera in cameras:
+        assert len(camera["counts"]) == len(edges) - 1 and sum(camera["counts"]) == camera["points"] > 0
+        assert 0 < camera["median_mm"] < MAX_MEDIAN_DISTANCE_MM and camera["median_mm"] <= camera["p95_mm"]
+        assert camera["observations"] == len(HEIGHTS) * CAPTURES_PER_HEIGHT
+    body = cloud.json()
+    assert body["frame"] == "reference" and body["units"] == "metres"
+    assert 0 < len(body["positions"]) == len(body["colours"]) <= MAX_CLOUD_POINTS
+    assert {tuple(c["colour"]) for c in body["cameras"]} == {tuple(c) for c in body["colours"]}
+    assert len(body["cameras"]) == 12
+    centre = np.mean(body["positions"], axis=0)  # the cube clouds sit between the cameras
+    poses = np.array([c["T_reference_from_camera"] for c in document["cameras"]])
+    assert np.linalg.norm(centre - poses[:, :3, 3].mean(axis=0)) < 1.0
+    assert cloud.headers["cache-control"] == "no-store" and residuals.headers["cache-control"] == "no-cache"
+    assert "residuals" not in report and "cloud" not in report and report["stage_times_s"]["result_views"] > 0
+    for view in ("residuals", "cloud"):
+        assert booth.client.get(f"/api/calibrations/99/{view}", headers=booth.reader).status_code == 404
+
+
+# -- every capture ends with an event; live previews never make a capture fail ---------------------
+
+LIVE_WARMUP_S = 0.2  # what a live preview burst spends starting a RealSense and letting its exposure settle
+PREVIEW_POLL_S = 0.05  # each poller's pause between two previews (the page refreshes about once a second)
+CAPTURES_WHILE_POLLING = 3
+
+
+def _capture_events(client: TestClient, operator: dict[str, str]) -> list[dict[str, Any]]:
+    text = client.get("/api/events?after=0&follow=false", headers=operator).text
+    events = [json.loads(line.removeprefix("data: ")) for line in text.splitlines() if line.startswith("data: ")]
+    return [event["data"] for event in events if event["kind"] == "capture"]
+
+
+def test_every_started_capture_ends_with_an_event_also_when_it_fails(
+    tmp_path: Path, tmp_path_factory: pytest.TempPathFactory
+) -> None:
+    recordings = quick_recordings(tmp_path_factory)
+    serials = load_booth_config(recordings / "booth.toml").serials
+    unplugged = PlaybackBackend(recordings, faults=[Fault(serial, FaultKind.MISSING, until_capture=2)
+                                                    for serial in serials])
+    client, operator, _ = _service(tmp_path, recordings, unplugged)
+    with client:
+        session = client.post("/api/sessions", headers=operator).json()["id"]
+        failed = client.post(f"/api/sessions/{session}/captures", json={"height": 1}, headers=operator)
+        done = client.post(f"/api/sessions/{session}/captures", json={"height": 1}, headers=operator)
+        events = _capture_events(client, operator)
+
+    assert failed.status_code == 503 and done.status_code == 201
+    assert [event["status"] for event in events] == ["running", "failed", "running", "done"]
+    first, second = events[:2], events[2:]
+    assert first[0]["capture_id"] == first[1]["capture_id"] != second[0]["capture_id"] == second[1]["capture_id"]
+    assert first[1]["error"] == failed.json()["detail"]
+    assert f"{serials[0]}: camera {serials[0]}: not connected" in first[1]["error"]
+    assert second[1]["position"] == done.json()["position"] == "h01-c1" and second[1]["written"] == 12
+
+
+class LiveLikeBooth:
+    """A playback booth under the live backend's name, so previews take the live path: each asks the
+    cameras for a fresh one-frame burst, which takes a warm-up as on a real RealSense."""
+
+    name = "live"
+
+    def __init__(self, root: Path) -> None:
+        self.inner = PlaybackBackend(root)
+        self.booth = self.inner.booth
+        self.frames = {path.stem: read_recording(path) for path in sorted((root / "h01-c1").glob("*.bag"))}
+
+    def list_devices(self) -> tuple:
+        return self.inner.list_devices()
+
+    def open(self, profile: StreamProfile | None = None) -> None:
+        self.inner.open(profile)
+
+    def capture(self, height: int, frames: int, serials: Sequence[str] | None = None) -> Burst:
+        if height != LIVE_PREVIEW_HEIGHT:
+            return self.inner.capture(height, frames, serials)
+        time.sleep(LIVE_WARMUP_S)  # the camera streams for a moment before its first good frame
+        wanted = serials if serials is not None else self.booth.serials
+        return Burst("live", iter([CameraResult(serial, recording=self.frames[serial]) for serial in wanted]))
+
+    def health(self) -> dict:
+        return self.inner.health()
+
+    def close(self) -> None:
+        self.inner.close()
+
+
+def test_live_previews_polled_during_captures_never_make_a_capture_fail(
+    tmp_path: Path, tmp_path_factory: pytest.TempPathFactory
+) -> None:
+    backend = LiveLikeBooth(quick_recordings(tmp_path_factory))
+    client, operator, _ = _service(tmp_path, backend.inner.root, backend)
+    previews: list[tuple[int, dict[str, str], float, float]] = []  # status, headers, asked s, answered s
+    lock, stop, polling = threading.Lock(), threading.Event(), threading.Event()
+
+    def poll(serial: str) -> None:
+        while not stop.is_set():
+            asked = time.monotonic()
+            response = client.get(f"/api/cameras/{serial}/preview", headers=operator)
+            with lock:
+                previews.append((response.status_code, dict(response.headers), asked, time.monotonic()))
+            polling.set()
+            stop.wait(PREVIEW_POLL_S)
+
+    with client:
+        session = client.post("/api/sessions", headers=operator).json()["id"]
+        pollers = [threading.Thread(target=poll, args=(serial,)) for serial in backend.booth.serials]
+        for poller in pollers:
+            poller.start()
+        captures, windows = [], []
+        try:
+            assert polling.wait(GATE_WAIT_S)
+            for height in range(1, CAPTURES_WHILE_POLLING + 1):
+                started = time.monotonic()
+                captures.append(client.post(f"/api/sessions/{session}/captures", json={"height": height},
+                                            headers=operator))
+                windows.append((started, time.monotonic()))
+        finally:
+            stop.set()
+            for poller in pollers:
+                poller.join(GATE_WAIT_S)
+
+    assert [c.status_code for c in captures] == [201] * CAPTURES_WHILE_POLLING, [c.text for c in captures]
+    assert {status for status, *_ in previews} <= {200, 503}
+    assert all(h["cache-control"] == "no-store" for status, h, *_ in previews if status == 200)
+    assert all(h["retry-after"] == "1" for status, h, *_ in previews if status == 503)
+    assert any(status == 200 for status, *_ in previews)
+    for start_s, end_s in windows:  # previews were answered while each capture ran
+        assert any(asked < end_s and answered > start_s for _, _, asked, answered in previews)
