@@ -1,13 +1,17 @@
 """Issue 5's accuracy benchmark: paper vs global (rigid + scale) vs global with depth self-calibration.
 
 Run: ``.venv/bin/python -m pytest bench -m bench -s -k accuracy``. For each shipped scenario the
-recording set is rendered, feature extraction runs once, and the three methods are compared against
-the ground truth: worst and median camera error (the reference camera, exact by definition, left
-out of the median), the paper's Table 1 total, the worst depth-scale error and the runtime of the
-whole method (reading and features included). The rigid + scale model's own limit on the same data
-is measured with perfect point correspondences: every face point replaced by the exact point on the
-true cube along its pixel's ray, distorted by exactly the renderer's scale bias and smooth depth
-error, without noise. Results go to ``bench/results/accuracy_<scenario>.json``,
+recording set is rendered, feature extraction runs once, and the methods are compared against the
+ground truth: worst and median camera error (the reference camera, exact by definition, left out
+of the median), the paper's Table 1 total, the worst depth-scale error and the runtime of the
+whole method (reading and features included). The default model also ties each camera's depth
+field to the floor and walls as shared planes; "cube only" is it without them
+(``RefinementParams.scene_planes=False``), and the rigid + scale model uses none. The runtimes of
+the models without planes leave out their extraction (its worker seconds over the worker count). Each global
+model's own limit on the same data is measured with perfect point correspondences: every face
+point replaced by the exact point on the true cube along its pixel's ray, and every plane point by
+the exact point on its true floor or wall, distorted by exactly the renderer's scale bias and smooth
+depth error, without noise. Results go to ``bench/results/accuracy_<scenario>.json``,
 ``bench/results/accuracy.md`` and ``bench/results/accuracy.png``.
 """
 
@@ -32,15 +36,18 @@ from calibration.metrics import ground_truth_errors
 from calibration.observation import FACE_NORMALS_CUBE, CubeObservation, FacePlane
 from calibration.refinement import RefinementParams, refine_global_details
 from calibration.result import CalibrationResult
+from calibration.scene_planes import ScenePlane, fit_plane, plane_in_frame
 from calibration.transforms import invert_transform
 from cameras.booth_config import BoothConfig
-from cameras.virtual_booth.layout import smooth_error_field
+from cameras.virtual_booth import build_booth, load_scenario
+from cameras.virtual_booth.layout import Box, smooth_error_field
 from service.pipeline import CalibrationRun, refine, run_calibration
 
 pytestmark = pytest.mark.bench
 
 SCENARIOS = ("quick", "standard", "hard")
-METHODS = ("paper", "global rigid+scale", "global + depth self-calibration")
+METHODS = ("paper", "global rigid+scale", "global + depth, cube only", "global + depth self-calibration")
+WORKERS = 2
 PERCENT = 100.0
 # Issue 5's "Must reach" bounds.
 STANDARD_MAX_ROTATION_DEG = 0.10
@@ -100,11 +107,36 @@ def _plane(points: np.ndarray, towards: np.ndarray) -> FacePlane:
     return FacePlane(normal, centroid, points, float(np.sqrt(np.mean(((points - centroid) @ normal) ** 2))))
 
 
+def enclosure_planes(truth: Mapping) -> tuple[np.ndarray, np.ndarray]:
+    """The virtual booth's floor, ceiling and walls: inward normals (6, 3), offsets (6,), world frame."""
+    booth = build_booth(load_scenario(truth["scenario"]), truth["seed"])
+    room = next(p for p in booth.static_scene if isinstance(p, Box) and p.inside)
+    axes, centre = room.world_from_box[:3, :3], room.world_from_box[:3, 3]
+    normals = np.concatenate([-axes.T, axes.T])  # +x, +y, +z faces seen from inside, then -x, -y, -z
+    offsets = np.concatenate([-(axes.T @ centre + room.half_extents_m), axes.T @ centre - room.half_extents_m])
+    return normals, offsets
+
+
+def _perfect_plane(plane: ScenePlane, camera_from_world: np.ndarray, world_planes: tuple[np.ndarray, np.ndarray],
+                   intrinsics: Intrinsics, distortion: np.ndarray) -> ScenePlane:
+    """A scene plane's points moved along their rays onto the true floor or wall it is, then distorted
+    by ``distortion`` (N,) (recorded / true depth, booth.toml's factor included). It keeps the measured
+    plane's scatter, which weighs its points in the solve as the measured ones are weighed."""
+    true = [plane_in_frame(n, d, camera_from_world) for n, d in zip(*world_planes, strict=True)]
+    normal, offset = max(true, key=lambda candidate: candidate[0] @ plane.normal - abs(candidate[1] - plane.offset_m))
+    rays = deproject(intrinsics, plane.pixels, np.ones(len(plane.pixels)))
+    points = rays * (offset / (rays @ normal) * distortion)[:, None]
+    fitted, fitted_offset, _ = fit_plane(points, np.zeros(3))
+    return ScenePlane(fitted, fitted_offset, points, plane.pixels, plane.rms_m, plane.inliers)
+
+
 def perfect_observation(
-    observation: CubeObservation, truth: Mapping, intrinsics: Intrinsics, booth_factor: float
+    observation: CubeObservation, truth: Mapping, intrinsics: Intrinsics, booth_factor: float,
+    world_planes: tuple[np.ndarray, np.ndarray],
 ) -> CubeObservation:
     """The observation with exact correspondences: each face point moved along its pixel's ray onto
-    the true cube, then given exactly the renderer's scale bias and smooth depth error (no noise)."""
+    the true cube, each scene plane point onto its true floor or wall, then given exactly the
+    renderer's scale bias and smooth depth error (no noise)."""
     serial = observation.serial
     camera_from_cube = invert_transform(np.asarray(truth["T_reference_from_camera"][serial])) @ np.asarray(
         truth["T_reference_from_cube"][observation.position]
@@ -124,7 +156,15 @@ def perfect_observation(
         faces.append(_plane(rays * (recorded * booth_factor)[:, None], face.normal))
     points = [face.points for face in faces]
     pose = refit_cube_pose(observation.camera_from_cube, points, observation.edge_m)
-    return replace(observation, camera_from_cube=pose, faces=(faces[0], faces[1], faces[2]))
+    camera_from_world = invert_transform(np.asarray(truth["T_world_from_camera"][serial]))
+    planes = []
+    for plane in observation.scene_planes:
+        u, v = plane.pixels[:, 0] / (intrinsics.width - 1), plane.pixels[:, 1] / (intrinsics.height - 1)
+        distortion = bias * (1 + smooth_error_field(coeffs, u, v)) * booth_factor
+        planes.append(_perfect_plane(plane, camera_from_world, world_planes, intrinsics, distortion))
+    return replace(
+        observation, camera_from_cube=pose, faces=(faces[0], faces[1], faces[2]), scene_planes=tuple(planes)
+    )
 
 
 def model_limits(run: CalibrationRun, truth: Mapping) -> dict[str, dict[str, float]]:
@@ -132,15 +172,15 @@ def model_limits(run: CalibrationRun, truth: Mapping) -> dict[str, dict[str, flo
     assert run.initial is not None
     intrinsics = run.depth_intrinsics
     booth: BoothConfig = run.recordings.booth
+    world_planes = enclosure_planes(truth)
     perfect = [
-        perfect_observation(o, truth, intrinsics[o.serial], booth.depth_scale.get(o.serial, 1.0))
+        perfect_observation(o, truth, intrinsics[o.serial], booth.depth_scale.get(o.serial, 1.0), world_planes)
         for o in run.observations
         if o.serial in intrinsics and o.position in truth["T_reference_from_cube"]
     ]
     transforms = {s: np.asarray(m) for s, m in truth["T_reference_from_camera"].items()}
     limits = {}
-    for name, depth in (("global rigid+scale", False), ("global + depth self-calibration", True)):
-        params = RefinementParams(depth_self_calibration=depth, holdout_folds=0)
+    for name, params in zip(METHODS[1:], _global_models(holdout_folds=0), strict=True):
         details = refine_global_details(perfect, run.initial, params, intrinsics)
         poses = {s: c.T_reference_from_camera for s, c in details.fit.solution.cameras.items()}
         errors = ground_truth_errors(poses, transforms, run.initial.reference_camera)
@@ -148,32 +188,38 @@ def model_limits(run: CalibrationRun, truth: Mapping) -> dict[str, dict[str, flo
     return limits
 
 
+def _global_models(**settings: int) -> tuple[RefinementParams, RefinementParams, RefinementParams]:
+    """Parameters of the global models of ``METHODS[1:]``, in that order (the last is the default)."""
+    return (
+        RefinementParams(depth_self_calibration=False, **settings),
+        RefinementParams(scene_planes=False, **settings),
+        RefinementParams(**settings),
+    )
+
+
 def measure(scenario: str, recordings: Path) -> dict:
-    """All three methods on one recording set (see the module docstring)."""
+    """Every method on one recording set (see the module docstring)."""
     truth = json.loads((recordings / "ground_truth.json").read_text(encoding="utf-8"))
-    run = run_calibration(recordings, "global", workers=2)
+    run = run_calibration(recordings, "global", workers=WORKERS)
     assert run.initial is not None
     times = run.stage_times_s
-    paper_s = times["read_and_features"] + times["graph_calibration"]
-    started = time.perf_counter()
-    rigid = refine(
-        run.observations,
-        run.initial,
-        run.recordings.booth,
-        RefinementParams(depth_self_calibration=False),
-        run.depth_intrinsics,
-    )
-    rigid_s = paper_s + time.perf_counter() - started
-    rows = [
-        _row(scenario, METHODS[0], run.initial, truth, paper_s),
-        _row(scenario, METHODS[1], rigid.result, truth, rigid_s),
-        _row(scenario, METHODS[2], run.result, truth, float(sum(times.values()))),
-    ]
+    planes_s = sum(o.timings_s.get("planes", 0.0) for o in run.outcomes) / WORKERS
+    paper_s = times["read_and_features"] - planes_s + times["graph_calibration"]
+    rows = [_row(scenario, METHODS[0], run.initial, truth, paper_s)]
+    for name, params in zip(METHODS[1:-1], _global_models()[:-1], strict=True):
+        started = time.perf_counter()
+        refined = refine(run.observations, run.initial, run.recordings.booth, params, run.depth_intrinsics)
+        rows.append(_row(scenario, name, refined.result, truth, paper_s + time.perf_counter() - started))
+    rows.append(_row(scenario, METHODS[-1], run.result, truth, float(sum(times.values()))))
     return {
         "scenario": scenario,
         "rows": [asdict(row) for row in rows],
         "model_limits": model_limits(run, truth),
-        "stage_s": {k: round(v, 2) for k, v in times.items()},
+        "stage_s": {**{k: round(v, 2) for k, v in times.items()}, "planes_in_features": round(planes_s, 2)},
+        "scene_planes": [
+            {"cameras": len(plane.serials), "points": plane.points, "rms_mm": round(plane.rms_mm, 2)}
+            for plane in run.result.scene_planes
+        ],
         "field_cameras": sum(
             c.depth_correction is not None and c.depth_correction.has_field for c in run.result.cameras
         ),
@@ -249,9 +295,12 @@ def write_plot(results: Sequence[dict]) -> Path:
     width = 0.8 / len(METHODS)
     positions = np.arange(len(results))
     for k, method in enumerate(METHODS):
-        rows = [next(r for r in result["rows"] if r["method"] == method) for result in results]
+        # A scenario measured before a method existed has no bar for it.
+        rows = [next((r for r in result["rows"] if r["method"] == method), None) for result in results]
         for axis, key in zip(axes, ("max_rotation_deg", "max_translation_mm", "runtime_s"), strict=True):
-            axis.bar(positions + (k - 1) * width, [r[key] for r in rows], width, label=method, color=f"C{k}")
+            offset = (k - (len(METHODS) - 1) / 2) * width
+            values = [np.nan if r is None else r[key] for r in rows]
+            axis.bar(positions + offset, values, width, label=method, color=f"C{k}")
     titles = ("worst camera rotation error (deg)", "worst camera translation error (mm)", "runtime (s)")
     for axis, title in zip(axes, titles, strict=True):
         axis.set_xticks(positions, [r["scenario"] for r in results])
@@ -277,10 +326,10 @@ def test_accuracy(scenario_set: tuple[str, Path]) -> None:
     record(f"accuracy_{scenario}", result)
     write_table(_stored())
     write_plot(_stored())
-    paper, rigid, depth = (MethodRow(**row) for row in result["rows"])
+    paper, rigid, cube_only, depth = (MethodRow(**row) for row in result["rows"])
     limit = result["model_limits"][METHODS[1]]
 
-    assert paper.cameras == rigid.cameras == depth.cameras == 12
+    assert paper.cameras == rigid.cameras == cube_only.cameras == depth.cameras == 12
     assert depth.runtime_s <= RUNTIME_RATIO * paper.runtime_s, (depth.runtime_s, paper.runtime_s)
     if scenario == "standard":
         assert depth.max_rotation_deg <= STANDARD_MAX_ROTATION_DEG, depth

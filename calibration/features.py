@@ -1,6 +1,7 @@
 """One observation end to end (paper, sections 3.3-3.4): a burst of RGB-D frames -> a cube pose.
 
-median depth over the burst -> segmentation -> point cloud with normals -> faces -> cube model.
+median depth over the burst -> segmentation -> point cloud with normals -> faces -> cube model,
+then the scene's large planes (floor, walls) outside the cube, which the global solve also uses.
 Bad data is an outcome, not an error: every way the cube can be missing or unusable ends in a
 :class:`RejectedObservation` whose reason an operator can act on.
 """
@@ -19,10 +20,12 @@ from calibration.faces import FaceExtraction, FaceExtractionParams, extract_face
 from calibration.observation import CUBE_EDGE_M, CubeObservation, RejectedObservation
 from calibration.point_cloud import CubeCloud, PointCloudParams, cube_point_cloud, median_depth
 from calibration.rgbd import RGBDFrame
+from calibration.scene_planes import ScenePlaneParams, find_scene_planes
 from calibration.segmentation import CubeMask, SegmentationParams, segment_cube
 from calibration.stopwatch import Stopwatch
 
 UNKNOWN_SERIAL = ""  # the serial of an observation made from no frames at all
+PLANES_STREAM = 1  # second random stream of an observation's seed: plane sampling apart from face clustering
 
 
 @dataclass(frozen=True, slots=True)
@@ -33,6 +36,7 @@ class FeatureParams:
     cloud: PointCloudParams = field(default_factory=PointCloudParams)
     faces: FaceExtractionParams = field(default_factory=FaceExtractionParams)
     cube: CubeFitParams = field(default_factory=CubeFitParams)
+    planes: ScenePlaneParams = field(default_factory=ScenePlaneParams)
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -42,7 +46,7 @@ class ObservationDiagnostics:
     ``mask`` the segmentation (depth pixels), ``cloud`` the cube points with normals, ``faces`` the
     extracted planes, each None if the pipeline stopped earlier; ``outliers_removed`` face points
     the cube model rejected; ``timings_s`` seconds per stage ("median", "segment", "cloud",
-    "faces", "cube"), empty unless a clock was given.
+    "faces", "cube", "planes"), empty unless a clock was given.
     """
 
     result: CubeObservation | RejectedObservation
@@ -108,9 +112,20 @@ def observe_cube_with_diagnostics(
         watch.lap("faces")
         report = fit_cube_report(faces, serial, position, edge_m, params.cube)
         watch.lap("cube")
+        result = report.result
+        if isinstance(result, CubeObservation):
+            planes = find_scene_planes(
+                frame.depth_m * depth_scale_factor,
+                frame.depth_intrinsics,
+                mask.mask,
+                params.planes,
+                np.random.default_rng([seed, PLANES_STREAM]),
+            )
+            result = dataclasses.replace(result, scene_planes=planes)
+            watch.lap("planes")
     except CalibrationError as error:  # malformed frames (shapes that contradict their intrinsics, ...)
         return reject(str(error))
-    return ObservationDiagnostics(report.result, mask, cloud, faces, report.outliers_removed, watch.timings_s)
+    return ObservationDiagnostics(result, mask, cloud, faces, report.outliers_removed, watch.timings_s)
 
 
 def observe_cube(
@@ -126,7 +141,8 @@ def observe_cube(
     ``frames``: a burst of RGB-D frames from one camera (depth (H, W) uint16, colour (h, w, 3)
     uint8, any resolutions); ``edge_m`` the cube's edge in metres; ``depth_scale_factor``
     multiplies every depth (per-camera scale correction); ``seed`` seeds the face clustering.
-    Returns a :class:`CubeObservation` in the depth sensor's frame, or a
+    Returns a :class:`CubeObservation` in the depth sensor's frame (with the scene's large planes
+    outside the cube, see ``calibration.scene_planes``), or a
     :class:`RejectedObservation` naming the reason (no colour stream, no cube, too few points,
     faces missing or not orthogonal, residual too large, malformed frames). Never raises for bad
     data.

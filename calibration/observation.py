@@ -8,10 +8,14 @@ resolving which is the calibration's job (see ``calibration.cube_symmetry``).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from calibration.transforms import apply_transform
+
+if TYPE_CHECKING:  # only for the annotation: scene_planes imports Open3D, which this module's users need not
+    from calibration.scene_planes import ScenePlane
 
 CUBE_EDGE_M = 0.25  # the paper's green calibration cube
 
@@ -43,7 +47,9 @@ class CubeObservation:
     ``camera_from_cube`` (4, 4) places the cube frame in the camera frame; the three visible faces
     are the cube frame's +x, +y and +z faces, in that order in ``faces``. ``edge_m`` is the edge
     length used for the model (the known edge unless it was fitted); ``rms_m`` is the RMS
-    point-to-model distance in metres; ``quality`` in [0, 1] (1 = perfect).
+    point-to-model distance in metres; ``quality`` in [0, 1] (1 = perfect). ``scene_planes``: the
+    large planes (floor, walls) the camera saw outside the cube in the same frames, largest first
+    (see ``calibration.scene_planes``; empty if none were extracted).
     """
 
     serial: str
@@ -53,6 +59,7 @@ class CubeObservation:
     edge_m: float
     rms_m: float
     quality: float
+    scene_planes: tuple[ScenePlane, ...] = ()
 
     @property
     def face_centres(self) -> np.ndarray:

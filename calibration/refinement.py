@@ -17,6 +17,18 @@ and the solver would lower every scale (DESIGN.md section 6). The known edge fix
 the reference camera's included, and the cube's right angles seen from several positions and by
 several cameras fix the field's tilt, which would otherwise pass for a camera rotation. The field's
 coefficients have a Tikhonov prior so that where the cube never was the field stays near zero.
+
+The booth's floor and walls are planar and fill most of every image (``calibration.scene_planes``).
+Every camera's planes are brought into the reference frame with the starting poses and grouped into
+physical planes; each plane seen by two or more cameras with a depth field becomes an unknown (unit normal ``n_j``, two
+tangent parameters, and offset ``d_j``), and a subsample of each camera's inlier points of it adds::
+
+    rho = w_cj * (n_j . (R_c q + t_c) - d_j) / (s_c * (1 + field_c(u, v)))
+
+with ``q`` the corrected point as above and ``w_cj = point_sigma / sigma(z)`` at the point's depth
+``z``: stereo depth noise grows as ``z^2``, scaled to the scatter of that camera's points of the
+plane (the far walls' points are noisier than the cube's). These tie the cameras' depth fields
+and scales together across the whole image, where the cube never was.
 Nothing is chained row to row. Observations still far off after the solve are dropped and the
 problem is solved once more.
 
@@ -31,6 +43,7 @@ from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 
 import numpy as np
+from scipy.linalg import null_space
 from scipy.optimize import OptimizeResult, least_squares
 from scipy.sparse import coo_matrix, csr_matrix, identity
 
@@ -57,10 +70,12 @@ from calibration.result import (
     CalibrationResult,
     CubePose,
     OutlierObservation,
+    SharedPlane,
     UncalibratedCamera,
 )
+from calibration.scene_planes import PLANE_POINTS_MIN, ScenePlane, fit_plane, group_planes, pixel_uv
 from calibration.stopwatch import Stopwatch
-from calibration.transforms import make_transform
+from calibration.transforms import apply_transform, make_transform
 from calibration.uncertainty import (
     FoldModel,
     HeldOutError,
@@ -76,11 +91,13 @@ OUTLIER_PREFIX = "global solve"  # how the reasons of the observations this meth
 POSE_PARAMS = 6  # rotation vector (rad) then translation (m)
 CAMERA_FIXED = 7  # a camera block's entries before its field: rotation (3), translation (3), scale (1)
 SCALE_ENTRY = 6  # index of the scale within a camera block
+PLANE_PARAMS = 3  # a shared plane's unknowns: two tangent turns of its normal (rad), then its offset (m)
+PLANE_TANGENTS = 2
 SMALL_ANGLE_RAD = 1e-8  # below this the series of the SO(3) left Jacobian is exact to double precision
 # Relative ridge on a block's Gram matrix before whitening: keeps the Cholesky factor defined for a
 # block the data barely constrain, far below any information the data carry.
 GRAM_REGULARISATION = 1e-12
-SOLVER_TOLERANCE = 1e-10  # ftol / xtol / gtol: relative changes far below the noise
+SOLVER_TOLERANCE = 1e-9  # ftol / xtol / gtol: relative changes far below the noise (1e-10 only adds rejected steps)
 # The inner sparse solver (LSMR) must solve each Gauss-Newton step accurately: with its default
 # tolerance the steps are poor and the outer iterations run into the hundreds.
 LSMR_TOLERANCE = 1e-10
@@ -103,7 +120,11 @@ class RefinementParams:
     ``outlier_floor_m`` is dropped before the second solve. ``holdout_folds``: folds over positions
     of the held-out check (0: no check, every eligible field is kept); a camera keeps its field
     only where its held-out error with the field is below its error without, plus
-    ``field_tolerance_mm``. ``max_evaluations`` caps each solve.
+    ``field_tolerance_mm``. ``max_evaluations`` caps each solve. ``scene_planes``: add the floor
+    and walls the observations carry as shared planes for the cameras with a depth field (see the
+    module docstring; the rigid model, ``depth_self_calibration=False``, uses none), with up to
+    ``max_points_per_plane`` points per camera and plane (seeded subsample over its observations;
+    the held-out check's solves take the same share of them as of the face points).
     """
 
     depth_self_calibration: bool = True
@@ -122,6 +143,11 @@ class RefinementParams:
     max_evaluations: int = 30  # warm-started solves converge in 3-10
     holdout_folds: int = 4
     field_tolerance_mm: float = 0.0
+    scene_planes: bool = True
+    # Per camera and plane, pooled over its observations. On the virtual booth's sets (7 measured)
+    # 1600 lowered the worst camera's error against the truth in every one; 400 helped in about
+    # half, 3200 less than 1600: the planes' own small errors (flying pixels, corners) begin to count.
+    max_points_per_plane: int = 1600
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -132,12 +158,13 @@ class RefinementParams:
             if not np.isfinite(value) or value <= 0:
                 raise CalibrationError(f"RefinementParams.{name} must be finite and > 0, got {value}")
         if (
-            min(self.max_points_per_face, self.holdout_points_per_face) < 3
+            min(self.max_points_per_face, self.holdout_points_per_face, self.max_points_per_plane) < 3
             or self.max_evaluations < 1
             or (self.holdout_folds < 0)
         ):
             raise CalibrationError(
-                "RefinementParams needs max_points_per_face >= 3, max_evaluations >= 1 and holdout_folds >= 0"
+                "RefinementParams needs max_points_per_face >= 3, max_points_per_plane >= 3, max_evaluations >= 1 "
+                "and holdout_folds >= 0"
             )
         if self.holdout_folds == 1:
             raise CalibrationError("RefinementParams.holdout_folds must be 0 (off) or >= 2")
@@ -165,6 +192,12 @@ class Problem:
     whose field is solved. Starting values: ``camera_poses`` (C, 4, 4), ``cube_poses`` (P, 4, 4)
     ``T_reference_from_cube``, ``scales`` (C,), ``fields`` (C, K). ``prior_weight`` (metres) turns
     a field coefficient into its prior residual.
+
+    Shared planes (S of them, seen by ``plane_serials``): starting ``plane_normals`` (S, 3) unit and
+    ``plane_offsets`` (S,) metres in the reference frame, ``plane_tangents`` (S, 3, 2) the fixed
+    directions the normal turns about. Per plane point (M,): ``plane_points`` (M, 3) metres in its
+    camera's frame, ``plane_camera`` / ``plane_index`` (M,) its camera and plane, ``plane_weights``
+    (M,) and ``plane_basis`` (M, K) the field's basis at its pixel.
     """
 
     serials: tuple[str, ...]
@@ -185,6 +218,15 @@ class Problem:
     fields: np.ndarray
     prior_weight: float
     field_order: int
+    plane_serials: tuple[tuple[str, ...], ...]
+    plane_normals: np.ndarray
+    plane_offsets: np.ndarray
+    plane_tangents: np.ndarray
+    plane_points: np.ndarray
+    plane_camera: np.ndarray
+    plane_index: np.ndarray
+    plane_weights: np.ndarray
+    plane_basis: np.ndarray
 
     @property
     def point_camera(self) -> np.ndarray:
@@ -209,11 +251,12 @@ class Layout:
     A camera's block is contiguous: pose (6, not for the reference), scale (1), field (K, if free).
     ``camera_columns`` (C, 7 + K) gives the column of each of a camera's padded entries (rotation,
     translation, scale, field terms), -1 where not free; ``cube_columns`` (P, 6) likewise for the
-    cube poses, which follow the cameras.
+    cube poses, which follow the cameras, and ``plane_columns`` (S, 3) for the shared planes last.
     """
 
     camera_columns: np.ndarray
     cube_columns: np.ndarray
+    plane_columns: np.ndarray
     size: int
 
     @property
@@ -232,7 +275,9 @@ def make_layout(problem: Problem) -> Layout:
     columns = np.where(valid, np.cumsum(valid).reshape(valid.shape) - 1, -1)
     start = int(valid.sum())
     cube_columns = start + np.arange(len(problem.positions) * POSE_PARAMS).reshape(-1, POSE_PARAMS)
-    return Layout(columns, cube_columns, start + cube_columns.size)
+    start += cube_columns.size
+    plane_columns = start + np.arange(len(problem.plane_offsets) * PLANE_PARAMS).reshape(-1, PLANE_PARAMS)
+    return Layout(columns, cube_columns, plane_columns, start + plane_columns.size)
 
 
 def _padded_start(problem: Problem, layout: Layout) -> np.ndarray:
@@ -252,7 +297,8 @@ def initial_vector(problem: Problem, layout: Layout) -> np.ndarray:
 @dataclass(frozen=True, slots=True, eq=False)
 class State:
     """What a parameter vector means: rotation vectors and rotations (C or P, 3 / 3x3), translations
-    (metres), scales (C,) and fields (C, K)."""
+    (metres), scales (C,) and fields (C, K); the shared planes' turns (S, 3) (rotation vectors of
+    their normals), unit normals (S, 3) and offsets (S,) metres."""
 
     camera_rotvecs: np.ndarray
     camera_rotations: np.ndarray
@@ -262,14 +308,20 @@ class State:
     cube_translations: np.ndarray
     scales: np.ndarray
     fields: np.ndarray
+    plane_rotvecs: np.ndarray
+    plane_normals: np.ndarray
+    plane_offsets: np.ndarray
 
 
 def unpack(problem: Problem, layout: Layout, x: np.ndarray) -> State:
-    """The state at ``x``; rotations are left perturbations ``exp(w) R0`` of the starting ones."""
+    """The state at ``x``; rotations are left perturbations ``exp(w) R0`` of the starting ones, and
+    a plane's normal is its starting one turned by ``exp(T a)`` (``T`` its two tangents)."""
     padded = _padded_start(problem, layout)
     padded[:, :POSE_PARAMS] = 0.0
     padded[layout.camera_valid] = x[layout.camera_columns[layout.camera_valid]]
     cube = x[layout.cube_columns]
+    plane = x[layout.plane_columns]
+    plane_rotvecs = np.einsum("sij,sj->si", problem.plane_tangents, plane[:, :PLANE_TANGENTS])
     return State(
         camera_rotvecs=padded[:, :3],
         camera_rotations=exp_so3(padded[:, :3]) @ problem.camera_poses[:, :3, :3],
@@ -279,6 +331,9 @@ def unpack(problem: Problem, layout: Layout, x: np.ndarray) -> State:
         cube_translations=problem.cube_poses[:, :3, 3] + cube[:, 3:],
         scales=padded[:, SCALE_ENTRY],
         fields=padded[:, CAMERA_FIXED:],
+        plane_rotvecs=plane_rotvecs,
+        plane_normals=np.einsum("sij,sj->si", exp_so3(plane_rotvecs), problem.plane_normals),
+        plane_offsets=problem.plane_offsets + plane[:, PLANE_TANGENTS],
     )
 
 
@@ -305,6 +360,19 @@ def _terms(problem: Problem, state: State) -> _Terms:
     return _Terms(residuals, factors, gains, rotated, normals, offsets)
 
 
+def _plane_terms(problem: Problem, state: State) -> _Terms:
+    """The same per plane point: ``offsets`` holds ``R_c q + t_c`` (the point, reference frame), and
+    residuals are unweighted (metres, corrected frame)."""
+    cam = problem.plane_camera
+    gains = 1.0 + np.einsum("nk,nk->n", problem.plane_basis, state.fields[cam])
+    factors = state.scales[cam] * gains
+    rotated = np.einsum("nij,nj->ni", state.camera_rotations[cam], problem.plane_points * factors[:, None])
+    placed = rotated + state.camera_translations[cam]
+    normals = state.plane_normals[problem.plane_index]
+    residuals = np.einsum("ni,ni->n", normals, placed) - state.plane_offsets[problem.plane_index]
+    return _Terms(residuals, factors, gains, rotated, normals, placed)
+
+
 def _prior_entries(problem: Problem) -> tuple[np.ndarray, np.ndarray]:
     """Camera index and field term (F,) of each prior row."""
     cameras = np.flatnonzero(problem.field_free)
@@ -312,12 +380,15 @@ def _prior_entries(problem: Problem) -> tuple[np.ndarray, np.ndarray]:
 
 
 def residual_vector(problem: Problem, layout: Layout, x: np.ndarray) -> np.ndarray:
-    """Point residuals (N,) in sensor units (metres), then the field prior's rows (F,)."""
+    """Point residuals (N,) in sensor units (metres), plane point residuals (M,) weighted, then the
+    field prior's rows (F,)."""
     state = unpack(problem, layout, x)
     terms = _terms(problem, state)
+    planes = _plane_terms(problem, state)
     cameras, fields = _prior_entries(problem)
     prior = problem.prior_weight * state.fields[cameras, fields]
-    return np.concatenate([terms.residuals / terms.factors, prior])
+    plane_residuals = problem.plane_weights * planes.residuals / planes.factors
+    return np.concatenate([terms.residuals / terms.factors, plane_residuals, prior])
 
 
 def left_jacobians(rotvecs: np.ndarray) -> np.ndarray:
@@ -359,12 +430,36 @@ def point_blocks(problem: Problem, state: State) -> tuple[np.ndarray, np.ndarray
     return camera_block, cube_block
 
 
+def plane_blocks(problem: Problem, state: State) -> tuple[np.ndarray, np.ndarray]:
+    """Derivatives of each weighted plane point residual: camera block (M, 7 + K) as in
+    :func:`point_blocks`, and plane block (M, 3): two tangent turns of the normal, then the offset."""
+    t = _plane_terms(problem, state)
+    cam, plane = problem.plane_camera, problem.plane_index
+    inverse = problem.plane_weights / t.factors
+    d_camera = np.einsum("ni,nij->nj", np.cross(t.rotated, t.normals), left_jacobians(state.camera_rotvecs)[cam])
+    shared = (np.einsum("ni,ni->n", t.normals, t.rotated) - t.residuals) * problem.plane_weights
+    scales = state.scales[cam]
+    camera_block = np.column_stack(
+        [
+            d_camera * inverse[:, None],
+            t.normals * inverse[:, None],
+            shared / (scales**2 * t.gains),
+            problem.plane_basis * (shared / (scales * t.gains**2))[:, None],
+        ]
+    )
+    # n = exp(T a) n0 turns by  dn = -[n]x J_l dw,  so  d r / d a = (n x p) . J_l T  with p the placed point.
+    turns = left_jacobians(state.plane_rotvecs) @ problem.plane_tangents
+    d_turn = np.einsum("ni,nij->nj", np.cross(t.normals, t.offsets), turns[plane])
+    plane_block = np.column_stack([d_turn * inverse[:, None], -inverse])
+    return camera_block, plane_block
+
+
 @dataclass(frozen=True, slots=True, eq=False)
 class Preconditioner:
     """A block-diagonal change of variables ``x = x0 + B z`` that whitens each camera and cube block.
 
-    ``camera`` (C, 7 + K, 7 + K) and ``cube`` (P, 6, 6) padded blocks (zero where not free);
-    ``matrix`` the sparse B (size, size). Within a camera the scale, the field and the pose are
+    ``camera`` (C, 7 + K, 7 + K), ``cube`` (P, 6, 6) and ``plane`` (S, 3, 3) padded blocks (zero
+    where not free); ``matrix`` the sparse B (size, size). Within a camera the scale, the field and the pose are
     strongly correlated (a field term over a small patch of the image looks like the scale plus a
     tilt); whitening them keeps the inner iterations of the sparse trust-region solver few. A
     block-diagonal B keeps the Jacobian's sparsity pattern.
@@ -372,6 +467,7 @@ class Preconditioner:
 
     camera: np.ndarray
     cube: np.ndarray
+    plane: np.ndarray
     matrix: csr_matrix
 
 
@@ -381,7 +477,8 @@ def identity_preconditioner(problem: Problem, layout: Layout) -> Preconditioner:
     valid = layout.camera_valid
     camera = np.eye(width)[None] * (valid[:, :, None] & valid[:, None, :])
     cube = np.broadcast_to(np.eye(POSE_PARAMS), (len(problem.positions), POSE_PARAMS, POSE_PARAMS))
-    return Preconditioner(camera, cube, identity(layout.size, format="csr"))
+    plane = np.broadcast_to(np.eye(PLANE_PARAMS), (len(problem.plane_offsets), PLANE_PARAMS, PLANE_PARAMS))
+    return Preconditioner(camera, cube, plane, identity(layout.size, format="csr"))
 
 
 def _whitening(gram: np.ndarray, valid: np.ndarray) -> np.ndarray:
@@ -403,43 +500,57 @@ def _block_matrix(blocks: Sequence[tuple[np.ndarray, np.ndarray]], size: int) ->
 
 def make_preconditioner(problem: Problem, layout: Layout, x: np.ndarray) -> Preconditioner:
     """Whitening blocks from the Jacobian at ``x`` (see :class:`Preconditioner`)."""
-    camera_block, cube_block = point_blocks(problem, unpack(problem, layout, x))
+    state = unpack(problem, layout, x)
+    camera_block, cube_block = point_blocks(problem, state)
+    plane_camera_block, plane_block = plane_blocks(problem, state)
     valid = layout.camera_valid
     width = valid.shape[1]
     camera = np.zeros((len(problem.serials), width, width))
     point_camera, point_position = problem.point_camera, problem.point_position
     for c in range(len(problem.serials)):
         rows = camera_block[point_camera == c]
-        gram = rows.T @ rows
+        plane_rows = plane_camera_block[problem.plane_camera == c]
+        gram = rows.T @ rows + plane_rows.T @ plane_rows
         gram[CAMERA_FIXED:, CAMERA_FIXED:] += problem.prior_weight**2 * np.eye(problem.terms)
         camera[c] = _whitening(gram, valid[c])
     cube = np.zeros((len(problem.positions), POSE_PARAMS, POSE_PARAMS))
     for k in range(len(problem.positions)):
         rows = cube_block[point_position == k]
         cube[k] = _whitening(rows.T @ rows, np.ones(POSE_PARAMS, dtype=bool))
+    plane = np.zeros((len(problem.plane_offsets), PLANE_PARAMS, PLANE_PARAMS))
+    for j in range(len(plane)):
+        rows = plane_block[problem.plane_index == j]
+        plane[j] = _whitening(rows.T @ rows, np.ones(PLANE_PARAMS, dtype=bool))
     blocks = [(layout.camera_columns[c][valid[c]], camera[c][np.ix_(valid[c], valid[c])]) for c in range(len(camera))]
     blocks += [(layout.cube_columns[k], cube[k]) for k in range(len(cube))]
-    return Preconditioner(camera, cube, _block_matrix(blocks, layout.size))
+    blocks += [(layout.plane_columns[j], plane[j]) for j in range(len(plane))]
+    return Preconditioner(camera, cube, plane, _block_matrix(blocks, layout.size))
 
 
 @dataclass(frozen=True, slots=True, eq=False)
 class Sparsity:
     """The Jacobian's fixed CSR structure.
 
-    Point rows: ``columns`` (N, 7 + K + 6) (camera block, then cube block), ``mask`` where free.
-    Prior rows (``prior_cameras``, ``prior_terms`` (F,)) span their camera's whole block, because
-    the preconditioner mixes a camera's entries. ``camera_rows`` / ``position_rows``: the point
-    rows of each camera / position.
+    Point rows: ``columns`` (N, 7 + K + 6) (camera block, then cube block), ``mask`` where free;
+    plane point rows after them: ``plane_columns`` (M, 7 + K + 3) (camera block, then plane block),
+    ``plane_mask``. Prior rows (``prior_cameras``, ``prior_terms`` (F,)) span their camera's whole
+    block, because the preconditioner mixes a camera's entries. ``camera_rows`` /
+    ``position_rows``: the point rows of each camera / position; ``camera_plane_rows`` /
+    ``plane_rows``: the plane point rows of each camera / plane.
     """
 
     columns: np.ndarray
     mask: np.ndarray
+    plane_columns: np.ndarray
+    plane_mask: np.ndarray
     indptr: np.ndarray
     indices: np.ndarray
     prior_cameras: np.ndarray
     prior_terms: np.ndarray
     camera_rows: tuple[np.ndarray, ...]
     position_rows: tuple[np.ndarray, ...]
+    camera_plane_rows: tuple[np.ndarray, ...]
+    plane_rows: tuple[np.ndarray, ...]
 
 
 def make_sparsity(problem: Problem, layout: Layout) -> Sparsity:
@@ -448,14 +559,32 @@ def make_sparsity(problem: Problem, layout: Layout) -> Sparsity:
         [layout.camera_columns[problem.point_camera], layout.cube_columns[problem.point_position]]
     )
     mask = columns >= 0
+    plane_columns = np.column_stack(
+        [layout.camera_columns[problem.plane_camera], layout.plane_columns[problem.plane_index]]
+    )
+    plane_mask = plane_columns >= 0
     prior_cameras, prior_terms = _prior_entries(problem)
     prior_columns = [layout.camera_columns[c][layout.camera_valid[c]] for c in prior_cameras]
-    counts = np.concatenate([mask.sum(axis=1), [len(c) for c in prior_columns]]).astype(np.int64)
+    counts = np.concatenate(
+        [mask.sum(axis=1), plane_mask.sum(axis=1), [len(c) for c in prior_columns]]
+    ).astype(np.int64)
     indptr = np.concatenate([[0], np.cumsum(counts)])
-    indices = np.concatenate([columns[mask], *prior_columns]).astype(np.int64)
-    camera_rows = tuple(np.flatnonzero(problem.point_camera == c) for c in range(len(problem.serials)))
-    position_rows = tuple(np.flatnonzero(problem.point_position == k) for k in range(len(problem.positions)))
-    return Sparsity(columns, mask, indptr, indices, prior_cameras, prior_terms, camera_rows, position_rows)
+    indices = np.concatenate([columns[mask], plane_columns[plane_mask], *prior_columns]).astype(np.int64)
+    cameras = range(len(problem.serials))
+    return Sparsity(
+        columns=columns,
+        mask=mask,
+        plane_columns=plane_columns,
+        plane_mask=plane_mask,
+        indptr=indptr,
+        indices=indices,
+        prior_cameras=prior_cameras,
+        prior_terms=prior_terms,
+        camera_rows=tuple(np.flatnonzero(problem.point_camera == c) for c in cameras),
+        position_rows=tuple(np.flatnonzero(problem.point_position == k) for k in range(len(problem.positions))),
+        camera_plane_rows=tuple(np.flatnonzero(problem.plane_camera == c) for c in cameras),
+        plane_rows=tuple(np.flatnonzero(problem.plane_index == j) for j in range(len(problem.plane_offsets))),
+    )
 
 
 def jacobian_matrix(
@@ -465,25 +594,32 @@ def jacobian_matrix(
     x: np.ndarray,
     preconditioner: Preconditioner | None = None,
 ) -> csr_matrix:
-    """The analytic Jacobian of :func:`residual_vector` at ``x``, sparse (N + F, size).
+    """The analytic Jacobian of :func:`residual_vector` at ``x``, sparse (N + M + F, size).
 
     With a ``preconditioner`` it is the Jacobian with respect to ``z``, where ``x = x0 + B z``.
     """
     precondition = preconditioner or identity_preconditioner(problem, layout)
-    camera_block, cube_block = point_blocks(problem, unpack(problem, layout, x))
+    state = unpack(problem, layout, x)
+    camera_block, cube_block = point_blocks(problem, state)
+    plane_camera_block, plane_block = plane_blocks(problem, state)
     if preconditioner is not None:
         # Row groups rather than a per-row gather: (N, 7 + K, 7 + K) copies would dominate the cost.
         for c, rows in enumerate(sparsity.camera_rows):
             camera_block[rows] = camera_block[rows] @ precondition.camera[c]
         for k, rows in enumerate(sparsity.position_rows):
             cube_block[rows] = cube_block[rows] @ precondition.cube[k]
+        for c, rows in enumerate(sparsity.camera_plane_rows):
+            plane_camera_block[rows] = plane_camera_block[rows] @ precondition.camera[c]
+        for j, rows in enumerate(sparsity.plane_rows):
+            plane_block[rows] = plane_block[rows] @ precondition.plane[j]
     point_data = np.column_stack([camera_block, cube_block])[sparsity.mask]
+    plane_data = np.column_stack([plane_camera_block, plane_block])[sparsity.plane_mask]
     valid = layout.camera_valid
     prior_data = [
         problem.prior_weight * precondition.camera[c, CAMERA_FIXED + j][valid[c]]
         for c, j in zip(sparsity.prior_cameras, sparsity.prior_terms, strict=True)
     ]
-    data = np.concatenate([point_data, *prior_data])
+    data = np.concatenate([point_data, plane_data, *prior_data])
     return csr_matrix((data, sparsity.indices, sparsity.indptr), shape=(len(sparsity.indptr) - 1, layout.size))
 
 
@@ -497,6 +633,89 @@ def _subsample(points: np.ndarray, limit: int, rng: np.random.Generator) -> np.n
     if len(points) <= limit:
         return points
     return points[np.sort(rng.choice(len(points), limit, replace=False))]
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class _PlaneRows:
+    """The shared planes of a problem and their points (see :class:`Problem`)."""
+
+    serials: tuple[tuple[str, ...], ...]
+    normals: np.ndarray
+    offsets: np.ndarray
+    tangents: np.ndarray
+    points: np.ndarray
+    camera: np.ndarray
+    index: np.ndarray
+    weights: np.ndarray
+    basis: np.ndarray
+
+
+def _plane_rows(
+    used: Sequence[CubeObservation],
+    serials: Sequence[str],
+    free: np.ndarray,
+    cameras: Mapping[str, CameraState],
+    params: RefinementParams,
+    intrinsics: Mapping[str, Intrinsics],
+    rng: np.random.Generator,
+) -> _PlaneRows:
+    """Group the observations' scene planes across cameras (starting poses and corrections) and
+    gather each camera's points of each shared plane; the plane starts as the fit to all of them.
+
+    Only cameras whose field is ``free`` (C,) take part: the planes are there to pin the field
+    where the cube never was; a rigid camera's planes would carry its unmodelled field (a
+    millimetre or more bow over a wall) into its pose.
+    """
+    terms = len(field_terms(params.field_order))
+    with_field = {serial for serial, is_free in zip(serials, free, strict=True) if is_free}
+    own: dict[str, list[ScenePlane]] = {}
+    if params.scene_planes:
+        for observation in used:
+            if observation.serial in with_field:
+                own.setdefault(observation.serial, []).extend(observation.scene_planes)
+    poses = {serial: cameras[serial].T_reference_from_camera for serial in own}
+    groups = group_planes(own, poses, {serial: cameras[serial].correction.scale for serial in own})
+    camera_index = {serial: i for i, serial in enumerate(serials)}
+    members, normals, offsets, tangents = [], [], [], []
+    points, camera, index, weights, basis = [], [], [], [], []
+    for j, group in enumerate(groups):
+        placed, centres = [], []
+        for serial, planes in sorted(group.items()):
+            chosen = _subsample(np.arange(sum(len(plane.points) for plane in planes)), params.max_points_per_plane, rng)
+            sample = np.concatenate([plane.points for plane in planes])[chosen]
+            pixels = np.concatenate([plane.pixels for plane in planes])[chosen]
+            counts = np.array([plane.inliers for plane in planes], dtype=np.float64)
+            rms = float(np.sqrt(np.sum(counts * np.array([plane.rms_m for plane in planes]) ** 2) / counts.sum()))
+            camera_intrinsics = intrinsics.get(serial)
+            uv = None if camera_intrinsics is None else pixel_uv(pixels, camera_intrinsics)
+            points.append(sample)
+            camera.append(np.full(len(sample), camera_index[serial]))
+            index.append(np.full(len(sample), j))
+            # Stereo depth noise grows with depth squared: sigma = a z^2, a from the plane's own scatter.
+            depth_sq = sample[:, 2] ** 2
+            noise = rms / np.sqrt(np.mean(depth_sq**2)) * depth_sq
+            weights.append(np.minimum(1.0, params.point_sigma_m / np.maximum(noise, np.finfo(float).tiny)))
+            basis.append(np.zeros((len(sample), terms)) if uv is None else field_basis(uv, params.field_order))
+            factors = cameras[serial].correction.factors(uv) if uv is not None else cameras[serial].correction.scale
+            pose = poses[serial]
+            placed.append(apply_transform(pose, sample * np.reshape(factors, (-1, 1))))
+            centres.append(pose[:3, 3])
+        normal, offset, _ = fit_plane(np.concatenate(placed), np.mean(centres, axis=0))
+        members.append(tuple(sorted(group)))
+        normals.append(normal)
+        offsets.append(offset)
+        tangents.append(null_space(normal[None, :]))
+    return _PlaneRows(
+        serials=tuple(members),
+        normals=np.array(normals).reshape(-1, 3),
+        offsets=np.array(offsets, dtype=np.float64),
+        tangents=np.array(tangents).reshape(-1, 3, PLANE_TANGENTS),
+        points=np.concatenate(points) if points else np.empty((0, 3)),
+        camera=np.concatenate(camera).astype(np.int64) if camera else np.empty(0, dtype=np.int64),
+        index=np.concatenate(index).astype(np.int64) if index else np.empty(0, dtype=np.int64),
+        weights=np.concatenate(weights) if weights else np.empty(0),
+        basis=np.concatenate(basis) if basis else np.empty((0, terms)),
+    )
 
 
 def build_problem(
@@ -515,7 +734,8 @@ def build_problem(
     starting values; ``symmetries`` maps ``(serial, position)`` to its index (see
     ``ResolvedSymmetry``); observations without one are left out. ``field_cameras``: whose field may
     be free (default: all), subject to ``params`` and to having ``intrinsics`` (serial -> depth
-    intrinsics).
+    intrinsics). With ``params.scene_planes`` the scene planes of the cameras with a free field
+    become shared planes (see :func:`_plane_rows`).
     """
     intrinsics = intrinsics or {}
     if reference not in cameras:
@@ -564,6 +784,7 @@ def build_problem(
         if free[i] and len(correction.coeffs) == terms:
             fields[i] = correction.coeffs
     sizes = tuple((intrinsics[s].width, intrinsics[s].height) if s in intrinsics else (0, 0) for s in serials)
+    planes = _plane_rows(used, serials, free, cameras, params, intrinsics, rng)
     return Problem(
         serials=serials,
         image_sizes=sizes,
@@ -583,6 +804,15 @@ def build_problem(
         fields=fields,
         prior_weight=params.point_sigma_m / params.field_prior_rms,
         field_order=params.field_order,
+        plane_serials=planes.serials,
+        plane_normals=planes.normals,
+        plane_offsets=planes.offsets,
+        plane_tangents=planes.tangents,
+        plane_points=planes.points,
+        plane_camera=planes.camera,
+        plane_index=planes.index,
+        plane_weights=planes.weights,
+        plane_basis=planes.basis,
     )
 
 
@@ -615,6 +845,19 @@ class Solution:
             if i > 0
         }
         return pose_uncertainty(self.optimum.jac, self.preconditioner.matrix, self.optimum.cost, columns)
+
+    def shared_planes(self) -> tuple[SharedPlane, ...]:
+        """The shared planes as solved, with their points' RMS residual (sensor units)."""
+        problem = self.problem
+        start = len(problem.points)
+        residuals = self.optimum.fun[start : start + len(problem.plane_points)] / problem.plane_weights
+        planes = []
+        for j, serials in enumerate(problem.plane_serials):
+            mine = residuals[problem.plane_index == j]
+            rms_mm = float(np.sqrt(np.mean(mine**2)) * M_TO_MM)
+            normal = self.state.plane_normals[j]
+            planes.append(SharedPlane(normal, float(self.state.plane_offsets[j]), serials, len(mine), rms_mm))
+        return tuple(planes)
 
 
 def solve(problem: Problem, params: RefinementParams, jacobian: str = "analytic") -> Solution:
@@ -758,7 +1001,13 @@ def _holdout(
     field_cameras: frozenset[str] | None = None,
 ) -> dict[str, HeldOutError]:
     folds = holdout_folds(fit.solution.problem.positions, params.holdout_folds)
-    fold_params = replace(params, max_points_per_face=params.holdout_points_per_face)
+    # The same share of plane points as of face points keeps the two in the full solve's balance.
+    share = params.holdout_points_per_face / params.max_points_per_face
+    fold_params = replace(
+        params,
+        max_points_per_face=params.holdout_points_per_face,
+        max_points_per_plane=max(PLANE_POINTS_MIN, round(params.max_points_per_plane * share)),
+    )
     solver = _fold_solver(fit, symmetries, reference, fold_params, intrinsics, field_cameras)
     return holdout_check(fit.inliers, symmetries, folds, solver, intrinsics)
 
@@ -931,6 +1180,7 @@ def assemble_result(
         cube_poses=tuple(
             CubePose(position, pose, members.get(position, ())) for position, pose in solution.cube_poses.items()
         ),
+        scene_planes=solution.shared_planes(),
     )
 
 

@@ -131,6 +131,22 @@ class CubePose:
 
 
 @dataclass(frozen=True, slots=True, eq=False)
+class SharedPlane:
+    """A plane of the booth (floor, wall) several cameras saw, as the global solve fitted it.
+
+    ``normal`` (3,) unit and ``offset_m`` in the reference frame (``normal . p = offset_m``; the
+    normal points to the side the cameras are on); ``serials`` the cameras whose points of it
+    entered the solve; ``points`` how many; ``rms_mm`` their RMS distance to it (sensor units).
+    """
+
+    normal: np.ndarray
+    offset_m: float
+    serials: tuple[str, ...]
+    points: int
+    rms_mm: float
+
+
+@dataclass(frozen=True, slots=True, eq=False)
 class CalibrationResult:
     """A whole booth's calibration by one method (``"paper"`` for the graph method).
 
@@ -141,7 +157,8 @@ class CalibrationResult:
     ``row_references`` each row's reference camera (None for a row without one). ``symmetries``
     (every valid observation of a calibrated camera, outliers included) and ``cube_poses`` (inliers
     only) give consistent cube poses for a later refinement. ``positions`` are all
-    positions with at least one observation; ``edge_m`` the cube edge used.
+    positions with at least one observation; ``edge_m`` the cube edge used. ``scene_planes``: the
+    floor and walls the global solve used as shared planes (empty for the paper's method).
     """
 
     method: str
@@ -157,6 +174,7 @@ class CalibrationResult:
     cube_poses: tuple[CubePose, ...]
     positions: tuple[str, ...]
     edge_m: float
+    scene_planes: tuple[SharedPlane, ...] = ()
 
     @property
     def transforms(self) -> dict[str, np.ndarray]:

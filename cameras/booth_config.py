@@ -111,7 +111,11 @@ def load_booth_config(path: Path) -> BoothConfig:
         data = tomllib.loads(Path(path).read_text(encoding="utf-8"))
     except FileNotFoundError as error:
         raise BoothConfigError(f"{path}: not found") from error
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as error:
+    except OSError as error:
+        raise BoothConfigError(f"{path}: cannot be read: {error}") from error
+    except RecursionError as error:  # tomllib recurses once per level of nested arrays or tables
+        raise BoothConfigError(f"{path}: not valid TOML: nested too deeply") from error
+    except ValueError as error:  # TOMLDecodeError, UnicodeDecodeError, an integer of more than 4,300 digits
         raise BoothConfigError(f"{path}: not valid TOML: {error}") from error
     return parse_booth_config(data, str(path))
 

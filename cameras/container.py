@@ -17,6 +17,10 @@ from cameras.errors import RecordingError
 
 CDR_HEADER_BYTES = 4  # ROS2 CDR encapsulation header before the payload
 FILE_VERSION_TOPIC = "/file_version"
+# What rosbags raises on a damaged bag besides ReaderError (found by tests/reliability): undecodable
+# header strings, lz4 frames it cannot decompress, and its own asserts on index record sizes
+BAG_READ_ERRORS = (ReaderError, OSError, struct.error, UnicodeDecodeError, RuntimeError, AssertionError, KeyError,
+                   ValueError)
 # /device_0/sensor_0/Depth_0/image/data (bag) and .../image/data/compressedDepth (db3)
 IMAGE_TOPIC = re.compile(r"/device_\d+/sensor_\d+/(?P<stream>[A-Za-z]+_\d+)/(image/data|imu/data)(/.*)?")
 
@@ -41,8 +45,8 @@ def _read_bag(path: Path) -> tuple[int | None, dict[str, int]]:
             for _, _, raw in bag.messages(connections=versions):
                 version = int(struct.unpack("<I", raw[:4])[0])
                 break
-    except (ReaderError, OSError, struct.error) as error:
-        raise RecordingError(f"{path}: not a readable ROS1 bag: {error}") from error
+    except BAG_READ_ERRORS as error:
+        raise RecordingError(f"{path}: cannot be opened as a ROS1 bag: {error!r}") from error
     return version, _stream_counts(topic_counts)
 
 
@@ -56,11 +60,16 @@ def _read_db3(path: Path) -> tuple[int | None, dict[str, int]]:
                 "SELECT m.data FROM messages m JOIN topics t ON m.topic_id = t.id WHERE t.name = ? LIMIT 1",
                 (FILE_VERSION_TOPIC,),
             ).fetchone()
-    except sqlite3.DatabaseError as error:
-        raise RecordingError(f"{path}: not a readable ROS2 sqlite recording: {error}") from error
+    except (sqlite3.DatabaseError, UnicodeDecodeError) as error:  # damaged text (the schema, a name)
+        raise RecordingError(f"{path}: cannot be opened as a ROS2 sqlite recording: {error}") from error
     version = None
     if version_row is not None:
-        version = int(struct.unpack("<I", version_row[0][CDR_HEADER_BYTES : CDR_HEADER_BYTES + 4])[0])
+        payload = version_row[0]
+        if not isinstance(payload, bytes) or len(payload) < CDR_HEADER_BYTES + 4:
+            raise RecordingError(f"{path}: cannot be opened as a ROS2 sqlite recording: {FILE_VERSION_TOPIC} damaged")
+        version = int(struct.unpack_from("<I", payload, CDR_HEADER_BYTES)[0])
+    if not all(isinstance(name, str) and isinstance(count, int) for name, count in rows):
+        raise RecordingError(f"{path}: cannot be opened as a ROS2 sqlite recording: its topics table is damaged")
     return version, _stream_counts(dict(rows))
 
 

@@ -1,42 +1,67 @@
 """Run work that touches librealsense in worker processes, so a crash costs a retry, not the caller.
 
-pyrealsense2 playback segfaults on roughly one file in 750 on these machines; a crashed worker
-breaks its whole pool, so the tasks that were in flight are retried once in a fresh pool.
+pyrealsense2 playback segfaults on roughly one file in 750 on these machines, and spins forever on
+some damaged ones (``cameras.playback.load_playback_device`` then ends the worker); a crashed worker
+breaks its whole pool, so the tasks that were in flight are retried, one at a time, in a fresh pool.
 """
 
 from __future__ import annotations
 
 import multiprocessing
 import os
-from collections.abc import Callable, Sequence
-from concurrent.futures import Future, ProcessPoolExecutor, as_completed
+from collections import deque
+from collections.abc import Callable, Iterator, Sequence
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
 from typing import Any, TypeVar
 
 Result = TypeVar("Result")
-ATTEMPTS = 2  # a task whose worker crashed is tried once more
 # Workers already run one per core; a multi-threaded BLAS in each oversubscribes the cores and
 # stalls (a cube fit went from 12 ms to 350 ms under load). Spawned children read these at start.
 SINGLE_THREAD_ENV = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 
 
 class WorkerCrashedError(RuntimeError):
-    """The worker process running a task died (twice) instead of returning."""
+    """The worker process running a task died twice (in company, then alone) instead of returning."""
 
 
-def _collect(futures: dict[Future[Any], int], results: dict[int, Any], crashed: list[int], total: int,
-             progress: Callable[[int, int], None] | None) -> None:
-    for future in as_completed(futures):
-        index = futures[future]
-        try:
-            results[index] = future.result()
-        except BrokenProcessPool:
-            crashed.append(index)
-            continue
-        except Exception as error:  # a failed task is data, the batch goes on
-            results[index] = error
-        if progress is not None:
-            progress(len(results), total)
+def run_isolated(
+    executor: Callable[[], ProcessPoolExecutor],
+    discard: Callable[[], None],
+    function: Callable[..., Any],
+    tasks: Sequence[tuple[Any, ...]],
+    workers: int,
+) -> Iterator[tuple[int, Any]]:
+    """Yield ``(task index, result or exception)`` as each ``function(*task)`` finishes.
+
+    At most ``workers`` tasks are in flight in ``executor()``'s pool, so a crash implicates only
+    those: a worker's crash breaks the whole pool, which is ``discard()``-ed, and the tasks that
+    were in flight are tried again one at a time, alone. A task that crashes alone too gets a
+    ``WorkerCrashedError``; a neighbour that only shared the broken pool is simply run again, and
+    tasks still queued were never at risk (two damaged files in one batch cost their own reads).
+    """
+    queue: deque[tuple[int, bool]] = deque((index, False) for index in range(len(tasks)))  # (task, suspect)
+    in_flight: dict[Future[Any], tuple[int, bool]] = {}
+    while queue or in_flight:
+        pool = executor()
+        while queue and len(in_flight) < max(1, workers) and not (in_flight and queue[0][1]):
+            index, suspect = queue.popleft()
+            in_flight[pool.submit(function, *tasks[index])] = (index, suspect)
+            if suspect:
+                break  # a suspect runs alone
+        done, _ = wait(in_flight, return_when=FIRST_COMPLETED)
+        if any(isinstance(future.exception(), BrokenProcessPool) for future in done):
+            done, _ = wait(in_flight)  # the pool is broken: every task in it ends now
+            discard()
+        for future in done:
+            index, suspect = in_flight.pop(future)
+            error = future.exception()
+            if not isinstance(error, BrokenProcessPool):
+                yield index, error if error is not None else future.result()  # a failed task is data
+            elif suspect:
+                yield index, WorkerCrashedError(f"the worker process crashed twice running task {tasks[index]!r}")
+            else:
+                queue.appendleft((index, True))
 
 
 def map_isolated(
@@ -48,28 +73,31 @@ def map_isolated(
     """``function(*task)`` for every task in ``workers`` spawned processes, results in task order.
 
     An exception raised by ``function`` is returned in its task's place; a task whose process
-    crashed twice gets a ``WorkerCrashedError``. ``progress(done, total)`` is called as tasks finish.
+    crashed twice (in company, then alone) gets a ``WorkerCrashedError``. ``progress(done, total)``
+    is called as tasks finish.
     """
     results: dict[int, Result | BaseException] = {}
-    pending = list(range(len(tasks)))
     context = multiprocessing.get_context("spawn")  # never fork a process that may hold librealsense
     for name, value in SINGLE_THREAD_ENV.items():
         os.environ.setdefault(name, value)
-    for _attempt in range(ATTEMPTS):
-        if not pending:
-            break
-        crashed: list[int] = []
-        with ProcessPoolExecutor(max_workers=max(1, workers), mp_context=context) as pool:
-            futures: dict[Future[Result], int] = {pool.submit(function, *tasks[i]): i for i in pending}
-            try:
-                _collect(futures, results, crashed, len(tasks), progress)
-            except BaseException:
-                # a cancelled job or an interrupt must not wait for every queued task to run
-                pool.shutdown(wait=False, cancel_futures=True)
-                raise
-        pending = sorted(crashed)
-    for index in pending:
-        results[index] = WorkerCrashedError(f"the worker process crashed twice running task {tasks[index]!r}")
-        if progress is not None:
-            progress(len(results), len(tasks))
+    pools: list[ProcessPoolExecutor] = []
+
+    def executor() -> ProcessPoolExecutor:
+        if not pools:
+            pools.append(ProcessPoolExecutor(max_workers=max(1, workers), mp_context=context))
+        return pools[0]
+
+    def discard(wait: bool = True) -> None:
+        if pools:
+            pools.pop().shutdown(wait=wait, cancel_futures=True)
+
+    try:
+        for index, result in run_isolated(executor, discard, function, tasks, workers):
+            results[index] = result
+            if progress is not None:
+                progress(len(results), len(tasks))
+    except BaseException:
+        discard(wait=False)  # a cancelled job or an interrupt must not wait for the tasks in flight
+        raise
+    discard()
     return [results[i] for i in range(len(tasks))]

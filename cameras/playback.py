@@ -8,6 +8,8 @@ crash the process on rare files, so ``read_recordings`` reads in worker processe
 
 from __future__ import annotations
 
+import faulthandler
+import multiprocessing
 import time
 from collections.abc import Iterable, Sequence
 from datetime import timedelta
@@ -29,6 +31,7 @@ RESTART_GRACE_S = 1.0  # after seek(0) the playback may still report "stopped" u
 STREAM_TIMEOUT_S = 30.0  # a stream that has not ended by then is reported, not waited on forever
 PLAYBACK_ATTEMPTS = 4  # a stream that comes up short of the container's count is replayed
 QUEUE_CAPACITY = 4096  # frames per stream held before we copy them out; recordings are short bursts
+LOAD_TIMEOUT_S = 30.0  # opening a recording takes well under a second; a worker stuck this long is ended
 
 _COLOR_CONVERSIONS = {
     "rgb8": None,
@@ -170,11 +173,22 @@ def play_stream(
 
 
 def load_playback_device(rs: Any, path: Path) -> tuple[Any, Any]:
-    """Open a recording as a librealsense playback device in non-real-time mode."""
+    """Open a recording as a librealsense playback device in non-real-time mode.
+
+    librealsense spins forever opening some damaged files (tests/reliability) and the call cannot be
+    interrupted, so in a worker process a file not opened within ``LOAD_TIMEOUT_S`` ends the process:
+    the isolation layer reports it like a crash, naming the file. The caller's process is never ended.
+    """
+    in_worker = multiprocessing.parent_process() is not None
+    if in_worker:
+        faulthandler.dump_traceback_later(LOAD_TIMEOUT_S, exit=True)
     try:
         device = rs.context().load_device(str(path))
     except RuntimeError as error:
         raise RecordingError(f"{path}: cannot be opened by librealsense: {error}") from error
+    finally:
+        if in_worker:
+            faulthandler.cancel_dump_traceback_later()
     playback = device.as_playback()
     playback.set_real_time(False)
     return device, playback
@@ -200,31 +214,33 @@ def read_recording(path: Path) -> Recording:
         raise RecordingError(f"{path}: no such recording")
     if path.suffix not in RECORDING_SUFFIXES:
         raise RecordingError(f"{path}: not a RealSense recording (expected {' or '.join(RECORDING_SUFFIXES)})")
+    _, counts = container_facts(path)  # first: a container rosbags or sqlite refuses never reaches librealsense
     rs = rs_module()
     device, playback = load_playback_device(rs, path)
-    sensors = list(device.query_sensors())
-    depth = _find_profile(sensors, rs.stream.depth, ["z16"])
-    if depth is None:
-        raise RecordingError(f"{path}: has no z16 depth stream")
-    color = _find_profile(sensors, rs.stream.color, _COLOR_CONVERSIONS)
-    _, counts = container_facts(path)
+    # librealsense raises RuntimeError on what a damaged file lacks (e.g. "Requested extrinsics are not
+    # available!", found by tests/reliability); ValueError and cv2.error come of what it says (a
+    # distortion model we do not know, frames whose size is not their profile's)
     try:
+        sensors = list(device.query_sensors())
+        depth = _find_profile(sensors, rs.stream.depth, ["z16"])
+        if depth is None:
+            raise RecordingError(f"{path}: has no z16 depth stream")
+        color = _find_profile(sensors, rs.stream.color, _COLOR_CONVERSIONS)
         depth_frames = play_stream(rs, path, playback, *depth, expected=counts.get(stream_key(depth[1])))
         color_frames = (
             play_stream(rs, path, playback, *color, expected=counts.get(stream_key(color[1]))) if color else None
         )
-        depth_scale = float(depth[0].as_depth_sensor().get_depth_scale())
-    except RuntimeError as error:
+        return Recording(
+            device=device_info(rs, device),
+            depth_scale=float(depth[0].as_depth_sensor().get_depth_scale()),
+            depth_intrinsics=intrinsics_of(depth[1]),
+            depth=depth_frames,
+            color_intrinsics=intrinsics_of(color[1]) if color else None,
+            color=color_frames,
+            color_from_depth=extrinsic(depth[1], color[1]) if color else np.eye(4),
+        )
+    except (RuntimeError, ValueError, cv2.error) as error:
         raise RecordingError(f"{path}: playback failed: {error}") from error
-    return Recording(
-        device=device_info(rs, device),
-        depth_scale=depth_scale,
-        depth_intrinsics=intrinsics_of(depth[1]),
-        depth=depth_frames,
-        color_intrinsics=intrinsics_of(color[1]) if color else None,
-        color=color_frames,
-        color_from_depth=extrinsic(depth[1], color[1]) if color else np.eye(4),
-    )
 
 
 def _read_or_error(path: Path) -> Recording | RecordingError:

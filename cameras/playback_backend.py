@@ -15,14 +15,13 @@ import multiprocessing
 import re
 import time
 from collections.abc import Callable, Iterator, Sequence
-from concurrent.futures import Future, ProcessPoolExecutor, as_completed
-from concurrent.futures.process import BrokenProcessPool
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Any
 
 from cameras.errors import CameraDeviceError, CameraError, CameraUnavailableError, RecordingError
 from cameras.interface import Fault, SimulatedBooth, StreamProfile
-from cameras.isolation import ATTEMPTS, WorkerCrashedError
+from cameras.isolation import run_isolated
 from cameras.playback import device_info, load_playback_device, read_recording, rs_module
 from cameras.recording import DeviceInfo, Recording
 from cameras.recording_set import open_recording_set
@@ -41,33 +40,15 @@ def _device_of(path: Path) -> DeviceInfo:
 
 
 class IsolatedPool:
-    """Spawned worker processes kept for many calls; a task whose worker crashed is retried once."""
+    """Spawned worker processes kept for many calls; a task whose worker crashed is retried once, alone."""
 
     def __init__(self, workers: int) -> None:
         self._workers = max(1, workers)
         self._pool: ProcessPoolExecutor | None = None
 
     def run(self, function: Callable[..., Any], tasks: Sequence[tuple[Any, ...]]) -> Iterator[tuple[int, Any]]:
-        """Yield ``(task index, result or exception)`` as each task finishes."""
-        pending = list(range(len(tasks)))
-        for _attempt in range(ATTEMPTS):
-            if not pending:
-                return
-            pool = self._executor()
-            futures: dict[Future[Any], int] = {pool.submit(function, *tasks[i]): i for i in pending}
-            crashed = []
-            for future in as_completed(futures):
-                try:
-                    yield futures[future], future.result()
-                except BrokenProcessPool:
-                    crashed.append(futures[future])
-                except Exception as error:
-                    yield futures[future], error
-            if crashed:
-                self.shutdown()  # a broken pool takes no more work
-            pending = sorted(crashed)
-        for index in pending:
-            yield index, WorkerCrashedError(f"the worker process crashed twice running {tasks[index]!r}")
+        """Yield ``(task index, result or exception)`` as each task finishes (``cameras.isolation.run_isolated``)."""
+        yield from run_isolated(self._executor, self.shutdown, function, tasks, self._workers)
 
     def _executor(self) -> ProcessPoolExecutor:
         if self._pool is None:

@@ -74,14 +74,20 @@ def load_ground_truth(root: Path) -> GroundTruth:
     path = Path(root) / GROUND_TRUTH_FILE
     try:
         data = json.loads(path.read_text(encoding="utf-8"))
-        transforms = {
-            serial: check_transform(matrix, f"{path}: T_reference_from_camera[{serial}]")
-            for serial, matrix in data["T_reference_from_camera"].items()
-        }
+        with np.errstate(over="ignore", invalid="ignore"):  # a huge entry overflows the rotation check: refused
+            transforms = {
+                serial: check_transform(matrix, f"{path}: T_reference_from_camera[{serial}]")
+                for serial, matrix in data["T_reference_from_camera"].items()
+            }
         reference = str(data["reference_camera"])
     except FileNotFoundError as error:
         raise RecordingError(f"{path}: not found (only virtual-booth sets have ground truth)") from error
-    except (json.JSONDecodeError, KeyError, TypeError, AttributeError, CalibrationError) as error:
+    except OSError as error:
+        raise RecordingError(f"{path}: cannot be read: {error}") from error
+    except RecursionError as error:  # json recurses once per level of nesting
+        raise RecordingError(f"{path}: malformed (nested too deeply)") from error
+    # ValueError: not UTF-8, not JSON, an integer of more than 4,300 digits, a ragged matrix
+    except (ValueError, KeyError, TypeError, AttributeError, CalibrationError) as error:
         raise RecordingError(f"{path}: malformed ({error!r})") from error
     extra = {k: v for k, v in data.items() if k not in ("reference_camera", "T_reference_from_camera")}
     return GroundTruth(reference_camera=reference, T_reference_from_camera=transforms, extra=extra)

@@ -96,6 +96,7 @@ def _calibrate(args: argparse.Namespace) -> int:
         args.workers,
         args.force,
         depth_self_calibration=args.depth_self_calibration,
+        frame=args.frame,
     )
 
 
@@ -121,6 +122,14 @@ def _add_calibrate(commands: argparse._SubParsersAction) -> None:
         action="store_false",
         help="global method with rigid poses and one depth scale per camera only (no depth field)",
     )
+    parser.add_argument(
+        "--frame",
+        default="reference",
+        choices=["reference", "booth"],
+        help="reference: poses in the reference camera's frame only; booth: also add the floor-aligned booth "
+        "frame (z up from the floor, origin on the floor under the booth's centre, x towards the reference "
+        "camera's pillar) and each camera's T_booth_from_camera (default: reference)",
+    )
     parser.add_argument("--report", help="also write a Markdown report with plots into this folder")
     parser.add_argument("--workers", type=int, default=2, help="worker processes (default: 2)")
     parser.add_argument("--force", action="store_true", help="replace an existing --out file")
@@ -136,6 +145,7 @@ def _export(args: argparse.Namespace) -> int:
         Path(args.out) if args.out else None,
         Path(args.recordings) if args.recordings else None,
         args.workers,
+        frame=args.frame,
     )
 
 
@@ -150,6 +160,13 @@ def _add_export(commands: argparse._SubParsersAction) -> None:
     parser.add_argument("--format", required=True, choices=["calibmarker", "ply"])
     parser.add_argument("--out", help="output file (calibmarker: default standard output; ply: required)")
     parser.add_argument("--recordings", help="recording set whose cube regions to merge (ply only)")
+    parser.add_argument(
+        "--frame",
+        default="reference",
+        choices=["reference", "booth"],
+        help="frame of the exported poses and points: reference (default) or booth (needs a document "
+        "calibrated with --frame booth)",
+    )
     parser.add_argument("--workers", type=int, default=2, help="worker processes (default: 2)")
     parser.set_defaults(handler=_export)
 

@@ -18,7 +18,7 @@ from calibration.transforms import rotation_angle_deg, translation_distance_m
 from calibration.uncertainty import UNCHECKED
 from cameras.errors import CameraError
 from cameras.recording_set import GROUND_TRUTH_FILE, load_ground_truth, open_recording_set
-from service.exports import merged_cube_cloud, write_ply, write_text_atomically
+from service.exports import merged_cube_cloud, transforms_in_frame, write_ply, write_text_atomically
 from service.extrinsics_document import (
     ExtrinsicsDocument,
     document_from_result,
@@ -30,6 +30,7 @@ from service.pipeline import (
     CalibrationRun,
     depth_intrinsics,
     extract_observations,
+    run_booth_frame,
     run_calibration,
     segmentation_params,
 )
@@ -65,24 +66,25 @@ def _print_summary(run: CalibrationRun, out: Path) -> None:
 
 
 def calibrate_command(recordings: Path, out: Path, method: str, report: Path | None, workers: int,
-                      force: bool, depth_self_calibration: bool = True) -> int:
+                      force: bool, depth_self_calibration: bool = True, frame: str = "reference") -> int:
     """Run a calibration, write the document (atomically) and optionally the report.
 
     ``depth_self_calibration`` (global method only): estimate a depth field per camera besides
-    its scale.
+    its scale. ``frame`` "booth" adds the floor-aligned booth frame to the document and the report.
     """
     if out.exists() and not force:
         raise CameraError(f"{out}: already exists; pass --force to replace it")
     refinement = RefinementParams(depth_self_calibration=depth_self_calibration)
     run = run_calibration(recordings, method, workers, progress=lambda stage: ProgressBar(f"{stage:>10}"),
-                          refinement_params=refinement)
+                          refinement_params=refinement, scene_planes=True if frame == "booth" else None)
     source = {"session": str(recordings), "positions": len(run.recordings.positions),
               "recordings": run.recordings.recording_count}
-    document = document_from_result(run.result, source)
+    booth_frame = run_booth_frame(run) if frame == "booth" else None
+    document = document_from_result(run.result, source, booth_frame=booth_frame)
     write_text_atomically(out, dump_extrinsics(document))
     if report is not None:
         truth = load_ground_truth(recordings) if (recordings / GROUND_TRUTH_FILE).is_file() else None
-        print(f"report: {write_report(run, report, truth)}")
+        print(f"report: {write_report(run, report, truth, booth_frame)}")
     _print_summary(run, out)
     calibrated_others = [c for c in run.result.cameras if c.serial != run.result.reference_camera]
     return EXIT_OK if calibrated_others else EXIT_NOTHING_USABLE
@@ -110,11 +112,14 @@ def document_corrections(document: ExtrinsicsDocument) -> dict[str, DepthCorrect
             for camera in document.cameras if camera.depth_correction is not None}
 
 
-def export_command(extrinsics: Path, fmt: str, out: Path | None, recordings: Path | None, workers: int) -> int:
-    """Export the document as the paper's calibmarker file or as a merged PLY of the cube regions."""
+def export_command(extrinsics: Path, fmt: str, out: Path | None, recordings: Path | None, workers: int,
+                   frame: str = "reference") -> int:
+    """Export the document as the paper's calibmarker file or as a merged PLY of the cube regions,
+    in the reference frame or (``frame`` "booth") the document's booth frame."""
     document = load_extrinsics(extrinsics)
+    transforms = transforms_in_frame(document, frame, extrinsics)
     if fmt == "calibmarker":
-        text = to_calibmarker(document)
+        text = to_calibmarker(document, transforms)
         if out is None:
             sys.stdout.write(text)
         else:
@@ -123,7 +128,7 @@ def export_command(extrinsics: Path, fmt: str, out: Path | None, recordings: Pat
         return EXIT_OK
     if out is None or recordings is None:
         raise CameraError("export --format ply needs --recordings DIR and --out FILE.ply")
-    points, owners = _cube_clouds(recordings, [document.transforms()], workers, [document_corrections(document)])[0]
+    points, owners = _cube_clouds(recordings, [transforms], workers, [document_corrections(document)])[0]
     write_ply(out, points, owners)
     print(f"wrote {out}: {len(points)} points from {len(set(owners.tolist()))} cameras")
     return EXIT_OK

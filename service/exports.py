@@ -1,4 +1,5 @@
-"""Exports derived from an extrinsics document: the merged cube cloud (PLY) and cloud comparisons."""
+"""Exports derived from an extrinsics document: the merged cube cloud (PLY) and cloud comparisons,
+in the reference camera's frame or, when the document carries one, the floor-aligned booth frame."""
 
 from __future__ import annotations
 
@@ -10,14 +11,25 @@ from pathlib import Path
 import numpy as np
 import open3d as o3d
 
+from calibration.errors import CalibrationError
 from calibration.observation import CubeObservation
 from calibration.transforms import apply_transform
+from service.extrinsics_document import ExtrinsicsDocument
 
 PALETTE = np.array(  # one colour per camera in merged clouds (tab20-like), cycled
     [[31, 119, 180], [255, 127, 14], [44, 160, 44], [214, 39, 40], [148, 103, 189], [140, 86, 75],
      [227, 119, 194], [127, 127, 127], [188, 189, 34], [23, 190, 207], [174, 199, 232], [255, 187, 120]],
     dtype=np.float64,
 ) / 255
+
+
+def transforms_in_frame(document: ExtrinsicsDocument, frame: str, path: Path) -> dict[str, np.ndarray]:
+    """Every camera's pose (4, 4) in ``frame`` ("reference" or "booth") for an export of the document
+    read from ``path``; ``CalibrationError`` naming the file when it has no booth frame."""
+    try:
+        return document.frame_transforms(frame)
+    except CalibrationError as error:
+        raise CalibrationError(f"{path}: {error}") from error
 
 
 def merged_cube_cloud(observations: Iterable[CubeObservation], transforms: Mapping[str, np.ndarray],

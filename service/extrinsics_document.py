@@ -1,25 +1,72 @@
 """The extrinsics document (DESIGN.md section 3): what ``booth calibrate --out`` writes and the API serves.
 
 This is a stable contract other systems parse: pydantic models validate it in both directions.
-Exports (the paper's ``calibrationFile.cfg``) are derived from it.
+Exports (the paper's ``calibrationFile.cfg``) are derived from it. ``booth calibrate --frame booth``
+adds the optional floor-aligned booth frame (``calibration.booth_frame``): a top-level
+``booth_frame`` and per camera ``T_booth_from_camera``; both keys are absent otherwise, and
+``T_reference_from_camera`` stays what it always is.
 """
 
 from __future__ import annotations
 
 import json
+from collections.abc import Mapping
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    SerializerFunctionWrapHandler,
+    ValidationError,
+    field_validator,
+    model_serializer,
+)
 
+from calibration.booth_frame import BoothFrame
 from calibration.errors import CalibrationError
 from calibration.metrics import GroupMetrics, Table1
 from calibration.result import CalibrationResult
 from calibration.transforms import check_transform
 
 DOCUMENT_UNITS = "metres"
+REFERENCE_FRAME, BOOTH_FRAME = "reference", "booth"
+FRAMES = (REFERENCE_FRAME, BOOTH_FRAME)  # what `booth calibrate/export --frame` take
+
+
+def _rigid_matrix(matrix: list[list[float]], name: str) -> list[list[float]]:
+    try:
+        check_transform(matrix, name)
+    except CalibrationError as error:
+        raise ValueError(str(error)) from error
+    return matrix
+
+
+class BoothFrameEntry(BaseModel):
+    """The optional floor-aligned booth frame: ``T_booth_from_reference`` maps reference-frame points
+    into it; ``floor_rms_mm`` is how far the cameras' floor points lie from the common floor,
+    ``camera_floor_mm`` the same per camera, ``cameras`` those whose floor was used;
+    ``description`` says how the axes are defined."""
+
+    model_config = ConfigDict(extra="allow")
+
+    T_booth_from_reference: list[list[float]]
+    floor_rms_mm: float
+    cameras: list[str] = []
+    camera_floor_mm: dict[str, float] = {}
+    description: str = ""
+
+    @field_validator("T_booth_from_reference")
+    @classmethod
+    def _rigid(cls, matrix: list[list[float]]) -> list[list[float]]:
+        return _rigid_matrix(matrix, "T_booth_from_reference")
+
+    @property
+    def matrix(self) -> np.ndarray:
+        return np.asarray(self.T_booth_from_reference, dtype=np.float64)
 
 
 class CameraExtrinsics(BaseModel):
@@ -31,7 +78,7 @@ class CameraExtrinsics(BaseModel):
     field over the image, whose formula it states), the formal 1-sigma ``uncertainty_deg`` /
     ``uncertainty_mm``, the ``heldout_mm`` / ``heldout_deg`` error on positions left out of the
     solve, and ``verdict`` ("ok", "weak", "failed"; "unchecked" for the paper method) with its
-    ``verdict_reason``.
+    ``verdict_reason``. ``T_booth_from_camera`` (only with a booth frame): the pose in the booth frame.
     """
 
     model_config = ConfigDict(extra="allow")
@@ -51,15 +98,25 @@ class CameraExtrinsics(BaseModel):
     heldout_deg: float | None = None
     verdict: str = "unchecked"
     verdict_reason: str = ""
+    T_booth_from_camera: list[list[float]] | None = None
 
     @field_validator("T_reference_from_camera")
     @classmethod
     def _rigid(cls, matrix: list[list[float]]) -> list[list[float]]:
-        try:
-            check_transform(matrix, "T_reference_from_camera")
-        except CalibrationError as error:
-            raise ValueError(str(error)) from error
-        return matrix
+        return _rigid_matrix(matrix, "T_reference_from_camera")
+
+    @field_validator("T_booth_from_camera")
+    @classmethod
+    def _rigid_booth(cls, matrix: list[list[float]] | None) -> list[list[float]] | None:
+        return None if matrix is None else _rigid_matrix(matrix, "T_booth_from_camera")
+
+    @model_serializer(mode="wrap")
+    def _without_absent_booth_pose(self, handler: SerializerFunctionWrapHandler) -> dict[str, Any]:
+        # Documents without a booth frame keep exactly the keys they always had.
+        data = handler(self)
+        if self.T_booth_from_camera is None:
+            data.pop("T_booth_from_camera", None)
+        return data
 
     @property
     def matrix(self) -> np.ndarray:
@@ -79,6 +136,14 @@ class ExtrinsicsDocument(BaseModel):
     cameras: list[CameraExtrinsics]
     metrics: dict[str, Any] = {}
     source: dict[str, Any] = {}
+    booth_frame: BoothFrameEntry | None = None
+
+    @model_serializer(mode="wrap")
+    def _without_absent_booth_frame(self, handler: SerializerFunctionWrapHandler) -> dict[str, Any]:
+        data = handler(self)
+        if self.booth_frame is None:
+            data.pop("booth_frame", None)
+        return data
 
     def camera(self, serial: str) -> CameraExtrinsics:
         for camera in self.cameras:
@@ -89,6 +154,18 @@ class ExtrinsicsDocument(BaseModel):
     def transforms(self) -> dict[str, np.ndarray]:
         """``T_reference_from_camera`` of every camera, as (4, 4) arrays."""
         return {camera.serial: camera.matrix for camera in self.cameras}
+
+    def frame_transforms(self, frame: str) -> dict[str, np.ndarray]:
+        """Every camera's pose (4, 4) in ``frame``: "reference" (``T_reference_from_camera``) or
+        "booth" (``T_booth_from_camera``); ``CalibrationError`` when the document has no booth frame."""
+        if frame == REFERENCE_FRAME:
+            return self.transforms()
+        if frame != BOOTH_FRAME:
+            raise CalibrationError(f"unknown frame {frame!r} (available: {', '.join(FRAMES)})")
+        if self.booth_frame is None:
+            raise CalibrationError("the document has no booth_frame; calibrate with --frame booth to add one")
+        booth_from_reference = self.booth_frame.matrix
+        return {serial: booth_from_reference @ matrix for serial, matrix in self.transforms().items()}
 
 
 def utc_now_iso() -> str:
@@ -113,14 +190,17 @@ def dump_extrinsics(document: ExtrinsicsDocument) -> str:
     return json.dumps(document.model_dump(mode="json"), indent=2) + "\n"
 
 
-def to_calibmarker(document: ExtrinsicsDocument) -> str:
+def to_calibmarker(document: ExtrinsicsDocument, transforms: Mapping[str, np.ndarray] | None = None) -> str:
     """The paper's ``calibrationFile.cfg``: ``idCam:k=serial`` and ``matCam:k=`` 16 row-major values.
 
-    Cameras are numbered from 0 in the document's order (top row first, pillar by pillar).
+    Cameras are numbered from 0 in the document's order (top row first, pillar by pillar);
+    ``transforms`` (serial -> (4, 4), e.g. ``frame_transforms("booth")``) replace the document's
+    ``T_reference_from_camera``.
     """
+    poses = document.transforms() if transforms is None else transforms
     lines = [f"numCams={len(document.cameras)}"]
     for index, camera in enumerate(document.cameras):
-        values = ",".join(f"{value:.9g}" for value in camera.matrix.ravel())
+        values = ",".join(f"{value:.9g}" for value in np.asarray(poses[camera.serial]).ravel())
         lines += [f"idCam:{index}={camera.serial}", f"matCam:{index}={values}"]
     return "\n".join(lines) + "\n"
 
@@ -146,8 +226,12 @@ def metrics_dict(table: Table1) -> dict[str, Any]:
 
 
 def document_from_result(result: CalibrationResult, source: dict[str, Any], version: int = 0,
-                         created_at: str | None = None) -> ExtrinsicsDocument:
-    """The extrinsics document of a calibration; uncalibrated cameras are listed with their reasons."""
+                         created_at: str | None = None, booth_frame: BoothFrame | None = None) -> ExtrinsicsDocument:
+    """The extrinsics document of a calibration; uncalibrated cameras are listed with their reasons.
+
+    ``booth_frame`` (optional) adds the document's ``booth_frame`` and every camera's
+    ``T_booth_from_camera``.
+    """
     cameras = [
         CameraExtrinsics(
             serial=camera.serial, row=camera.row, col=camera.col,
@@ -158,6 +242,8 @@ def document_from_result(result: CalibrationResult, source: dict[str, Any], vers
             uncertainty_deg=camera.uncertainty_deg, uncertainty_mm=camera.uncertainty_mm,
             heldout_mm=camera.heldout_mm, heldout_deg=camera.heldout_deg,
             verdict=camera.verdict, verdict_reason=camera.verdict_reason,
+            T_booth_from_camera=None if booth_frame is None
+            else booth_frame.in_booth(camera.T_reference_from_camera).tolist(),
         )
         for camera in result.cameras
     ]
@@ -172,4 +258,5 @@ def document_from_result(result: CalibrationResult, source: dict[str, Any], vers
         uncalibrated=[
             {"serial": c.serial, "row": c.row, "col": c.col, "reason": c.reason} for c in result.uncalibrated
         ],
+        booth_frame=None if booth_frame is None else BoothFrameEntry.model_validate(booth_frame.to_dict()),
     )

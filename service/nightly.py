@@ -41,6 +41,7 @@ from calibration.refinement import RefinementParams
 from calibration.transforms import apply_transform, invert_transform, rotation_angle_deg, translation_distance_m
 from cameras.errors import CameraError
 from cameras.recording_set import RecordingSet, open_recording_set
+from service.calibration_views import calibration_views
 from service.extrinsics_document import ExtrinsicsDocument, document_from_result
 from service.pipeline import depth_intrinsics, extract_observations, refine, segmentation_params
 from service.publishing import CameraScore, Publisher, current_decision, quality_gate
@@ -273,7 +274,9 @@ def carry_observation(observation: CubeObservation, new_from_old: np.ndarray) ->
                             points=apply_transform(new_from_old, face.points))
         for face in observation.faces
     )
-    return dataclasses.replace(observation, camera_from_cube=new_from_old @ observation.camera_from_cube, faces=faces)
+    planes = tuple(plane.transformed(new_from_old) for plane in observation.scene_planes)  # floor and walls too
+    return dataclasses.replace(observation, camera_from_cube=new_from_old @ observation.camera_from_cube, faces=faces,
+                               scene_planes=planes)
 
 
 def corrected(observations: Sequence[CubeObservation], document: ExtrinsicsDocument,
@@ -296,6 +299,7 @@ class Recalibration:
     document: ExtrinsicsDocument
     relocated: dict[str, np.ndarray]
     not_relocated: tuple[str, ...]
+    views: dict[str, Any]  # the result view's histograms and merged cloud, as a calibration job's report has them
 
 
 def recalibrate(session_observations: Sequence[CubeObservation], rejected: Sequence[RejectedObservation],
@@ -337,7 +341,8 @@ def recalibrate(session_observations: Sequence[CubeObservation], rejected: Seque
     if method == GLOBAL_METHOD:
         result = refine(observations, result, booth, RefinementParams(), intrinsics or {}).result
     document = document_from_result(result, source)
-    return Recalibration(document, relocated, tuple(s for s in moved if s not in relocated))
+    views = calibration_views(observations, result, intrinsics or {})
+    return Recalibration(document, relocated, tuple(s for s in moved if s not in relocated), views)
 
 
 # --------------------------------------------------------------------------------------------
@@ -399,7 +404,7 @@ class NightlyHandler:
         details.update(candidate_drift=_drift_table(after), relocated=sorted(candidate.relocated),
                        not_relocated=list(candidate.not_relocated),
                        scores={"current": _scores(drift), "candidate": _scores(after)})
-        return JobOutcome(candidate.document.model_dump_json(), {"nightly": details}, details)
+        return JobOutcome(candidate.document.model_dump_json(), {"nightly": details, **candidate.views}, details)
 
     def finish(self, job: JobRecord, outcome: JobOutcome, worker: Worker) -> None:
         slot = str(job.params.get("slot", ""))

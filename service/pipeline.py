@@ -1,7 +1,8 @@
 """One calibration run over a recording set: read, extract the cube per observation, solve, measure.
 
 Reading and feature extraction run together in crash-isolated worker processes (both cores), one
-task per camera per position, so only small cube observations cross process boundaries. The
+task per camera per position, so only small cube observations (with a few hundred points of each
+floor and wall plane the camera saw) cross process boundaries. The
 global method (the default) starts from the paper's graph solution and refines it in one more
 worker process: that process gets a single-threaded BLAS, which the sparse solver's many small
 vector operations need on a loaded machine (a multi-threaded BLAS made it 2-3x slower).
@@ -16,12 +17,14 @@ from pathlib import Path
 
 import numpy as np
 
+from calibration.booth_frame import BoothFrame, booth_frame
 from calibration.camera_model import Intrinsics
 from calibration.features import FeatureParams, observe_cube_with_diagnostics
 from calibration.graph_calibration import GraphParams, calibrate_paper
 from calibration.observation import CubeObservation, RejectedObservation
 from calibration.refinement import RefinementParams, assemble_result, can_refine, refine_global_details
 from calibration.result import CalibrationResult
+from calibration.scene_planes import ScenePlaneParams
 from calibration.segmentation import SegmentationParams
 from cameras.booth_config import BoothConfig
 from cameras.errors import BoothConfigError, CameraError
@@ -174,18 +177,25 @@ def run_calibration(root: Path, method: str = DEFAULT_METHOD, workers: int = 2,
                     progress: ProgressFactory | None = None,
                     feature_params: FeatureParams | None = None,
                     graph_params: GraphParams | None = None,
-                    refinement_params: RefinementParams | None = None) -> CalibrationRun:
+                    refinement_params: RefinementParams | None = None,
+                    scene_planes: bool | None = None) -> CalibrationRun:
     """Calibrate the recording set at ``root`` with ``method``; bad observations are data, not errors.
 
     ``"global"`` (default): the paper's graph solution refined by one global least squares with
     per-camera depth self-calibration, checked on held-out positions (``refinement_params``, e.g.
-    ``depth_self_calibration=False``); ``"paper"``: the graph solution alone.
+    ``depth_self_calibration=False``); ``"paper"``: the graph solution alone. ``scene_planes``:
+    whether feature extraction also finds the floor and walls (default: when the global solve uses
+    them; the booth frame needs them too); ignored with explicit ``feature_params``.
     """
     if method not in METHODS:
         raise CameraError(f"unknown method {method!r} (available: {', '.join(METHODS)})")
     recordings = open_recording_set(Path(root))
     booth = recordings.booth
-    params = feature_params or FeatureParams(segmentation=segmentation_params(booth))
+    refinement_params = refinement_params or RefinementParams()
+    if scene_planes is None:
+        scene_planes = method == "global" and refinement_params.scene_planes
+    planes = ScenePlaneParams() if scene_planes else ScenePlaneParams(max_planes=0)
+    params = feature_params or FeatureParams(segmentation=segmentation_params(booth), planes=planes)
     times: dict[str, float] = {}
     started = time.perf_counter()
     outcomes = extract_observations(recordings, params, workers, progress("features") if progress else None)
@@ -199,6 +209,15 @@ def run_calibration(root: Path, method: str = DEFAULT_METHOD, workers: int = 2,
     times["graph_calibration"] = time.perf_counter() - started
     if method == "paper":
         return CalibrationRun(recordings, method, result, tuple(outcomes), times)
-    refined = refine(observations, result, booth, refinement_params or RefinementParams(), depth_intrinsics(outcomes))
+    refined = refine(observations, result, booth, refinement_params, depth_intrinsics(outcomes))
     times.update(refined.timings_s)
     return CalibrationRun(recordings, method, refined.result, tuple(outcomes), times, initial=result)
+
+
+def run_booth_frame(run: CalibrationRun) -> BoothFrame:
+    """The floor-aligned booth frame of a run's calibration (``calibration.booth_frame``), from the
+    floor every calibrated camera saw, corrected with its estimated depth correction."""
+    result = run.result
+    corrections = {c.serial: c.depth_correction for c in result.cameras if c.depth_correction is not None}
+    rows = run.recordings.booth.rows
+    return booth_frame(run.observations, result.transforms, corrections, run.depth_intrinsics, rows)

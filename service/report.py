@@ -8,7 +8,8 @@ from pathlib import Path
 import numpy as np
 from matplotlib.figure import Figure  # no pyplot: reports render headless with no global state
 
-from calibration.metrics import GroundTruthErrors, GroupMetrics, ground_truth_errors
+from calibration.booth_frame import BoothFrame
+from calibration.metrics import M_TO_MM, GroundTruthErrors, GroupMetrics, ground_truth_errors
 from calibration.refinement import OUTLIER_PREFIX
 from calibration.uncertainty import UNCHECKED
 from cameras.recording_set import GroundTruth
@@ -128,6 +129,37 @@ def _baseline(run: CalibrationRun, truth: GroundTruth | None) -> list[str]:
             f"{errors.mean_translation_mm:.2f} mm.", ""]
 
 
+def _scene_planes(run: CalibrationRun) -> list[str]:
+    """The floor and walls the global solve tied the cameras' depth to."""
+    planes = run.result.scene_planes
+    if not planes:
+        return []
+    lines = ["## Scene planes (floor, walls) in the global solve", "",
+             "Large planes outside the cube, each seen by several cameras, solved as one plane together with the "
+             "cameras' depth fields; RMS is the cameras' points' distance to it.", "",
+             "| plane | normal (reference frame) | offset mm | cameras | points | RMS mm |",
+             "| --- | --- | --- | --- | --- | --- |"]
+    lines += [f"| {k} | {' '.join(f'{c:+.3f}' for c in plane.normal)} | {plane.offset_m * M_TO_MM:.1f} | "
+              f"{len(plane.serials)}: {', '.join(plane.serials)} | {plane.points} | {plane.rms_mm:.2f} |"
+              for k, plane in enumerate(planes, start=1)]
+    return [*lines, ""]
+
+
+def _booth_frame(run: CalibrationRun, frame: BoothFrame | None) -> list[str]:
+    """The floor fit behind the booth frame, and every camera's height above the floor."""
+    if frame is None:
+        return []
+    lines = ["## Booth frame (floor fit)", "",
+             f"z up from the floor fitted to {len(frame.cameras)} cameras' floor points (RMS distance to the common "
+             f"floor {frame.floor_rms_mm:.2f} mm), origin on the floor under the booth's centre, x towards the "
+             "reference camera's pillar.", "",
+             "| camera | height above floor m | its floor points' RMS mm |", "| --- | --- | --- |"]
+    for camera in run.result.cameras:
+        height = frame.in_booth(camera.T_reference_from_camera)[2, 3]
+        lines.append(f"| {camera.serial} | {height:.4f} | {_fmt(frame.camera_floor_mm.get(camera.serial))} |")
+    return [*lines, ""]
+
+
 def _problems(run: CalibrationRun) -> list[str]:
     lines = ["## Observations left out", ""]
     rejected = sorted(run.rejected, key=lambda r: (r.position, r.serial))
@@ -140,8 +172,12 @@ def _problems(run: CalibrationRun) -> list[str]:
     return [*lines, ""]
 
 
-def write_report(run: CalibrationRun, out_dir: Path, truth: GroundTruth | None = None) -> Path:
-    """Write ``report.md`` and its plots into ``out_dir`` (created); returns the Markdown path."""
+def write_report(run: CalibrationRun, out_dir: Path, truth: GroundTruth | None = None,
+                 booth_frame: BoothFrame | None = None) -> Path:
+    """Write ``report.md`` and its plots into ``out_dir`` (created); returns the Markdown path.
+
+    ``booth_frame`` (``booth calibrate --frame booth``) adds the floor fit and camera heights.
+    """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     result = run.result
@@ -165,6 +201,8 @@ def write_report(run: CalibrationRun, out_dir: Path, truth: GroundTruth | None =
     lines += _verdicts(run)
     groups = [*result.metrics.rows, *result.metrics.row_pairs, result.metrics.total]
     lines += ["## Paper metrics (Table 1: cube reconstructed with this calibration)", "", *_table1(groups), ""]
+    lines += _scene_planes(run)
+    lines += _booth_frame(run, booth_frame)
     lines += _problems(run)
     lines += ["## Camera poses", "", f"![camera poses]({POSES_PLOT})", ""]
     times = {**run.stage_times_s, **{f"per observation: {k}": v for k, v in run.feature_stage_means_s().items()}}

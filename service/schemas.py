@@ -195,6 +195,43 @@ class DiffOut(BaseModel):
                                             rotation_deg=c.rotation_deg) for c in diff.cameras])
 
 
+class CameraResidualsOut(BaseModel):
+    """One camera's histogram of point-to-model distances (see ``calibration.model_residuals``)."""
+
+    serial: str
+    row: int
+    col: int
+    counts: list[int] = Field(description="points per bin of bin_edges_mm; the last bin also holds those beyond")
+    median_mm: float
+    p95_mm: float
+    points: int = Field(description="face points measured, the sum of counts")
+    observations: int = Field(description="the camera's observations the calibration used")
+
+
+class ResidualsOut(BaseModel):
+    """Point-to-model distances per calibrated camera: each used face point, depth-corrected and
+    mapped into the reference frame, to the surface of the solved cube at its position."""
+
+    bin_edges_mm: list[float] = Field(description="shared by every camera: 0 to the cameras' median 99th "
+                                                  "percentile (rounded up to 0.5 mm), equal bins")
+    cameras: list[CameraResidualsOut]
+
+
+class CloudCameraOut(BaseModel):
+    serial: str
+    colour: list[int] = Field(description="r, g, b (0-255) of this camera's points")
+
+
+class CloudOut(BaseModel):
+    """The cube face points of every calibrated camera merged in the reference frame (subsampled)."""
+
+    frame: Literal["reference"]
+    units: Literal["metres"]
+    positions: list[list[float]] = Field(description="[x, y, z] per point, metres")
+    colours: list[list[int]] = Field(description="[r, g, b] per point, 0-255: one colour per camera")
+    cameras: list[CloudCameraOut]
+
+
 class Activated(BaseModel):
     version: int
     current: bool = True
@@ -280,3 +317,45 @@ class Page(BaseModel, Generic[Item]):
     @classmethod
     def of(cls, items: list[Item]) -> Page[Item]:
         return cls(data=items, count=len(items))
+
+
+# -- errors --------------------------------------------------------------------------------------
+
+
+class Problem(BaseModel):
+    """An error as every route answers it: RFC 9457 ``application/problem+json``."""
+
+    type: str = "about:blank"
+    title: str
+    status: int
+    detail: str
+    instance: str = ""
+    errors: list[dict[str, Any]] | None = Field(None, description="each validation error (422 only)")
+    folder: str | None = Field(None, description="the folder whose disk is too full (507 only)")
+    free_bytes: int | None = Field(None, description="its free space (507 only)")
+    needed_bytes: int | None = Field(None, description="what the capture needs (507 only)")
+
+
+PROBLEM_MEDIA_TYPE = "application/problem+json"
+PROBLEM_DESCRIPTIONS = {
+    400: "a state-changing request with a Host header that is not the service's",
+    401: "no bearer token, or an unknown or revoked one",
+    403: "the token's role may not do this, or a state-changing request from a foreign Origin",
+    404: "no such session, job, version, camera or token",
+    409: "conflicts with what is running or done (a capture or nightly run in progress, a finished job, ...)",
+    413: "the request body is larger than the service's limit",
+    422: "a malformed path, query, header or body (each error listed), or an unknown method",
+    503: "the booth could not capture: no camera delivered frames, or a simulated booth has no capture left there",
+    507: "the data folder's disk has too little free space for the capture (names the folder and the bytes)",
+}
+
+
+def problem_responses(*statuses: int) -> dict[int | str, dict[str, Any]]:
+    """OpenAPI ``responses`` for these error statuses, each a Problem document."""
+    schema = Problem.model_json_schema()
+    return {status: {"description": PROBLEM_DESCRIPTIONS[status], "content": {PROBLEM_MEDIA_TYPE: {"schema": schema}}}
+            for status in statuses}
+
+
+READ_ERRORS = problem_responses(401, 403, 422)  # every protected route
+WRITE_ERRORS = problem_responses(400, 401, 403, 413, 422)  # every protected state-changing route

@@ -8,6 +8,7 @@ placeholder or short is an error outside demo mode.
 from __future__ import annotations
 
 import os
+import tomllib
 from pathlib import Path
 from typing import Any
 
@@ -28,6 +29,7 @@ DEFAULT_PORT = 8000
 DEFAULT_CRON = "0 3 * * *"  # nightly recalibration at 03:00 local time
 DEFAULT_GRACE_S = 6 * 3600.0  # a missed night is caught up if the service starts within 6 h of it
 DEFAULT_BODY_LIMIT_BYTES = 64 * 1024  # every request body is a small JSON object
+DEFAULT_MIN_FREE_BYTES = 2**30  # kept free beyond a capture's own size (~100 MB for 12 x 4 frames at 848x480)
 MIN_TOKEN_LENGTH = 32  # a secret shorter than this was typed by hand, not generated
 PLACEHOLDER_TOKENS = frozenset({"changethis", "change-me", "changeme", "secret", "token", "admin", "password"})
 LOOPBACK_HOSTS = ("localhost", "127.0.0.1", "::1")
@@ -52,6 +54,7 @@ class Settings(BaseSettings):
     allowed_hosts: list[str] = []  # Host headers accepted on state-changing requests ("*": any)
     cors_origins: list[str] = []  # CORS is off unless origins are listed here
     max_body_bytes: int = Field(DEFAULT_BODY_LIMIT_BYTES, gt=0)
+    min_free_bytes: int = Field(DEFAULT_MIN_FREE_BYTES, ge=0)  # a capture must leave this much free on the disk
     workers: int = Field(2, ge=1)  # feature-extraction processes per calibration
     method: str | None = None  # calibration method of jobs that do not name one (None: the pipeline's default)
     auto_publish: bool = True  # a new version becomes current when it passes the quality gate
@@ -126,10 +129,21 @@ class Settings(BaseSettings):
 
 
 def load_settings(**overrides: Any) -> Settings:
-    """Settings from the file, the environment and ``overrides`` (None values are ignored)."""
+    """Settings from the file, the environment and ``overrides`` (None values are ignored).
+
+    Errors name the setting and, when one is configured, the settings file.
+    """
+    file = os.environ.get(SETTINGS_FILE_ENV)
+    named = f" (settings file {file}, or the environment)" if file else ""
     try:
         return Settings(**{key: value for key, value in overrides.items() if value is not None})
     except ValidationError as error:
         first = error.errors()[0]
         where = ".".join(str(part) for part in first["loc"]) or "settings"
-        raise SettingsError(f"setting {where}: {first['msg'].removeprefix('Value error, ')}") from error
+        raise SettingsError(f"setting {where}: {first['msg'].removeprefix('Value error, ')}{named}") from error
+    except RecursionError as error:  # tomllib recurses once per level of nested arrays or tables
+        raise SettingsError(f"{file}: not valid TOML: nested too deeply") from error
+    except (OSError, tomllib.TOMLDecodeError, UnicodeDecodeError) as error:
+        raise SettingsError(f"{file}: not valid TOML: {error}") from error
+    except ValueError as error:  # e.g. an integer of more than 4,300 digits, an environment value that is not JSON
+        raise SettingsError(f"settings: {error}{named}") from error

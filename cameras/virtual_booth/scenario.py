@@ -315,7 +315,10 @@ def _read(path: Path) -> dict[str, Any]:
     try:
         text = path.read_text(encoding="utf-8")
         data = json.loads(text) if path.suffix == ".json" else tomllib.loads(text)
-    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError, json.JSONDecodeError) as error:
+    except RecursionError as error:  # both parsers recurse once per level of nesting
+        raise ScenarioError(f"scenario {path.name}: cannot read: nested too deeply") from error
+    # ValueError: not UTF-8, not TOML or JSON, an integer of more than 4,300 digits
+    except (OSError, ValueError) as error:
         raise ScenarioError(f"scenario {path.name}: cannot read: {error}") from error
     if not isinstance(data, dict):
         raise ScenarioError(f"scenario {path.name}: top level must be a table")

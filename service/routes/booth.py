@@ -6,9 +6,9 @@ from fastapi import APIRouter
 
 from service.app import booth_heights
 from service.deps import ContextDep, ReaderDep
-from service.schemas import BoothOut
+from service.schemas import READ_ERRORS, BoothOut
 
-router = APIRouter(prefix="/api", tags=["booth"])
+router = APIRouter(prefix="/api", tags=["booth"], responses=READ_ERRORS)
 
 
 @router.get("/booth")

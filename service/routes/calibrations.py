@@ -10,9 +10,11 @@ from fastapi import APIRouter, Header, Response, status
 from service.deps import PublisherDep, ReaderDep
 from service.publishing import CLOUD_VIEW, RESIDUALS_VIEW, StoredView
 from service.routes.extrinsics import etag_matches
-from service.schemas import CloudOut, ResidualsOut
+from service.routes.params import RowId
+from service.schemas import READ_ERRORS, CloudOut, ResidualsOut, problem_responses
 
-router = APIRouter(prefix="/api/calibrations", tags=["calibrations"])
+router = APIRouter(prefix="/api/calibrations", tags=["calibrations"],
+                   responses={**READ_ERRORS, **problem_responses(404)})
 # A version's data never change, so a strong ETag names them; like the extrinsics, clients may keep
 # the histograms but revalidate (cheap: 304).
 RESIDUALS_CACHE_CONTROL = {"Cache-Control": "no-cache"}
@@ -32,17 +34,17 @@ def view_response(view: StoredView, headers: dict[str, str], if_none_match: str 
 
 
 @router.get("/{version}/report")
-def report(version: int, _: ReaderDep, publisher: PublisherDep) -> dict[str, Any]:
+def report(version: RowId, _: ReaderDep, publisher: PublisherDep) -> dict[str, Any]:
     return publisher.report(version)
 
 
 @router.get("/{version}/residuals", response_model=ResidualsOut, responses=NOT_MODIFIED)
-def residuals(version: int, _: ReaderDep, publisher: PublisherDep,
+def residuals(version: RowId, _: ReaderDep, publisher: PublisherDep,
               if_none_match: Annotated[str | None, Header()] = None) -> Response:
     return view_response(publisher.view(version, RESIDUALS_VIEW), RESIDUALS_CACHE_CONTROL, if_none_match)
 
 
 @router.get("/{version}/cloud", response_model=CloudOut, responses=NOT_MODIFIED)
-def cloud(version: int, _: ReaderDep, publisher: PublisherDep,
+def cloud(version: RowId, _: ReaderDep, publisher: PublisherDep,
           if_none_match: Annotated[str | None, Header()] = None) -> Response:
     return view_response(publisher.view(version, CLOUD_VIEW), CLOUD_CACHE_CONTROL, if_none_match)

@@ -9,8 +9,9 @@ from fastapi.responses import StreamingResponse
 
 from service.deps import OperatorDep, StoreDep
 from service.events import event_stream, start_after
+from service.schemas import READ_ERRORS
 
-router = APIRouter(prefix="/api", tags=["events"])
+router = APIRouter(prefix="/api", tags=["events"], responses=READ_ERRORS)
 
 
 @router.get("/events", response_class=StreamingResponse,

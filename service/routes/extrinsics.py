@@ -5,27 +5,31 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING, Annotated, Literal
 
-from fastapi import APIRouter, Header, Query, Response, status
+from fastapi import APIRouter, Header, Response, status
 from starlette.datastructures import Headers
 from starlette.types import Receive, Scope, Send
 
 from service.auth import AuthError, authenticate, bearer_token
 from service.deps import ContextDep, OperatorDep, PublisherDep, ReaderDep, StoreDep
 from service.publishing import PublishedVersion, diff_documents
-from service.schemas import Activated, DiffOut, Page, VersionOut
+from service.routes.params import RowId, VersionQuery
+from service.schemas import READ_ERRORS, WRITE_ERRORS, Activated, DiffOut, Page, VersionOut, problem_responses
 from service.store import NotFoundError, Role, StoreError
 
 if TYPE_CHECKING:
     from service.app import ServiceContext
 
-router = APIRouter(prefix="/api/extrinsics", tags=["extrinsics"])
+router = APIRouter(prefix="/api/extrinsics", tags=["extrinsics"], responses=READ_ERRORS)
 Format = Literal["json", "calibmarker"]
 CACHE_CONTROL = "no-cache"  # clients may keep a copy but must revalidate (cheap: 304 on a matching ETag)
 DOCUMENT_RESPONSES = {200: {"content": {"application/json": {}, "text/plain": {}},
-                            "description": "the extrinsics document (DESIGN.md section 3) or calibrationFile.cfg"}}
+                            "description": "the extrinsics document (DESIGN.md section 3) or calibrationFile.cfg"},
+                      304: {"description": "If-None-Match names this version's ETag"},
+                      **problem_responses(404)}
 
 
-def _matches(if_none_match: str | None, etag: str) -> bool:
+def etag_matches(if_none_match: str | None, etag: str) -> bool:
+    """Whether an If-None-Match header names ``etag`` (weak or strong) or is ``*``."""
     if not if_none_match:
         return False
     tags = {tag.strip().removeprefix("W/") for tag in if_none_match.split(",")}
@@ -36,7 +40,7 @@ def document_response(version: PublishedVersion, fmt: Format, if_none_match: str
     """A version as JSON or calibmarker, with its ETag; 304 when If-None-Match names it."""
     etag = version.etag if fmt == "json" else f'{version.etag[:-1]}-calibmarker"'
     headers = {"ETag": etag, "Cache-Control": CACHE_CONTROL, "X-Calibration-Version": str(version.record.version)}
-    if _matches(if_none_match, etag):
+    if etag_matches(if_none_match, etag):
         return Response(status_code=status.HTTP_304_NOT_MODIFIED, headers=headers)
     if fmt == "calibmarker":
         return Response(version.calibmarker(), media_type="text/plain; charset=utf-8", headers=headers)
@@ -87,15 +91,15 @@ def history(_: ReaderDep, store: StoreDep) -> Page[VersionOut]:
     return Page.of([VersionOut.of(record, current) for record in reversed(store.versions())])
 
 
-@router.get("/diff")
-def diff(a: Annotated[int, Query(ge=1)], b: Annotated[int, Query(ge=1)], _: ReaderDep,
+@router.get("/diff", responses=problem_responses(404))
+def diff(a: VersionQuery, b: VersionQuery, _: ReaderDep,
          publisher: PublisherDep) -> DiffOut:
     return DiffOut.of(diff_documents(publisher.load(a), publisher.load(b)))
 
 
 @router.get("/{version}", response_class=Response, responses=DOCUMENT_RESPONSES)
 def version_extrinsics(
-    version: int,
+    version: RowId,
     _: ReaderDep,
     publisher: PublisherDep,
     format: Format = "json",
@@ -104,8 +108,8 @@ def version_extrinsics(
     return document_response(publisher.load(version), format, if_none_match)
 
 
-@router.post("/{version}/activate")
-def activate(version: int, principal: OperatorDep, publisher: PublisherDep) -> Activated:
+@router.post("/{version}/activate", responses={**WRITE_ERRORS, **problem_responses(404, 409)})
+def activate(version: RowId, principal: OperatorDep, publisher: PublisherDep) -> Activated:
     reason = f"activated by token {principal.token_id}"
     publisher.activate(version, reason)
     return Activated(version=version, reason=reason)

@@ -8,10 +8,10 @@ from fastapi import APIRouter, status
 
 from service.deps import ContextDep, OperatorDep, StoreDep
 from service.nightly import start_night
-from service.schemas import NightlyRunOut, Page
+from service.schemas import READ_ERRORS, WRITE_ERRORS, NightlyRunOut, Page, problem_responses
 from service.store import ConflictError
 
-router = APIRouter(prefix="/api/nightly", tags=["nightly"])
+router = APIRouter(prefix="/api/nightly", tags=["nightly"], responses=READ_ERRORS)
 
 
 @router.get("")
@@ -19,7 +19,7 @@ def list_runs(_: OperatorDep, store: StoreDep) -> Page[NightlyRunOut]:
     return Page.of([NightlyRunOut.of(run) for run in reversed(store.nights())])
 
 
-@router.post("/run", status_code=status.HTTP_202_ACCEPTED)
+@router.post("/run", status_code=status.HTTP_202_ACCEPTED, responses={**WRITE_ERRORS, **problem_responses(409)})
 def run_now(_: OperatorDep, context: ContextDep) -> NightlyRunOut:
     slot = f"manual {datetime.now().astimezone().isoformat(timespec='seconds')}"
     record = start_night(context, slot)

@@ -17,6 +17,7 @@ from functools import cache
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from calibration.camera_model import Intrinsics, deproject
 from calibration.cube_symmetry import cube_rotations
 from calibration.observation import CUBE_EDGE_M, FACE_NORMALS_CUBE, CubeObservation, FacePlane
 from calibration.transforms import apply_transform, invert_transform, make_transform
@@ -37,6 +38,10 @@ MIN_FACE_COS = 0.12  # faces seen at more grazing angles than ~83 deg give extra
 FACE_INSET_M = 0.01  # extraction drops border pixels, so sampled points keep off the edges
 POINTS_PER_FACE = 300
 NOISE_M = 0.001  # 1 mm depth noise
+# The booth's enclosure: walls this far outside the pillars, floor at z = 0, ceiling above.
+ROOM_HALF_M = np.array([PILLAR_HALF_X_M + 0.12, PILLAR_HALF_Y_M + 0.12])
+CEILING_M = 2.4
+ROOM_NOISE_AT_1M_M = 0.0015  # D4xx depth noise grows with the square of depth
 
 
 def serial_for(row: int, col: int) -> str:
@@ -224,3 +229,38 @@ def visibility_table(booth: SyntheticBooth) -> dict[str, Sequence[str]]:
     for observation in booth.observations:
         table[observation.serial].append(observation.position)
     return table
+
+
+def room_planes_world() -> tuple[np.ndarray, np.ndarray]:
+    """The enclosure's planes: inward unit normals (6, 3) and offsets (6,) (``n . p = d``), world
+    frame, metres: floor, ceiling, walls at -x, +x, -y, +y."""
+    normals = np.array([[0, 0, 1], [0, 0, -1], [1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0]], dtype=np.float64)
+    offsets = np.array([0.0, -CEILING_M, -ROOM_HALF_M[0], -ROOM_HALF_M[0], -ROOM_HALF_M[1], -ROOM_HALF_M[1]])
+    return normals, offsets
+
+
+def room_depth(
+    world_from_camera: np.ndarray,
+    intrinsics: Intrinsics,
+    rng: np.random.Generator,
+    factor: Callable[[np.ndarray], np.ndarray] | None = None,
+    stride: int = 4,
+    noise_at_1m_m: float = ROOM_NOISE_AT_1M_M,
+) -> np.ndarray:
+    """Depth image (H, W) metres of the empty enclosure seen from ``world_from_camera``, on every
+    ``stride``-th row and column (0, no data, elsewhere: plane finding samples a few thousand pixels
+    anyway), with noise growing with depth squared; ``factor`` maps pixels (N, 2) to recorded / true
+    depth (N,)."""
+    rows, columns = np.mgrid[0 : intrinsics.height : stride, 0 : intrinsics.width : stride]
+    pixels = np.column_stack([columns.ravel(), rows.ravel()]).astype(np.float64)
+    rays = deproject(intrinsics, pixels, np.ones(len(pixels))) @ world_from_camera[:3, :3].T
+    normals, offsets = room_planes_world()
+    along = rays @ normals.T
+    with np.errstate(divide="ignore"):
+        t = (offsets - normals @ world_from_camera[:3, 3])[None, :] / along
+    depth = np.where(along < 0, t, np.inf).min(axis=1)  # leaving the room through the nearest plane
+    depth = depth * (1.0 if factor is None else factor(pixels))
+    depth = depth + rng.normal(0, 1, len(depth)) * noise_at_1m_m * depth**2
+    image = np.zeros((intrinsics.height, intrinsics.width))
+    image[rows.ravel(), columns.ravel()] = depth
+    return image

@@ -156,7 +156,7 @@ def test_diagnostics_report_stages_and_timings() -> None:
     assert isinstance(diagnostics.result, CubeObservation)
     assert diagnostics.mask is not None and diagnostics.mask.found
     assert diagnostics.cloud is not None and diagnostics.faces is not None
-    assert list(diagnostics.timings_s) == ["median", "segment", "cloud", "faces", "cube"]
+    assert list(diagnostics.timings_s) == ["median", "segment", "cloud", "faces", "cube", "planes"]
     assert all(seconds == 1.0 for seconds in diagnostics.timings_s.values())
     assert observe_cube_with_diagnostics(frames, "p").timings_s == {}
 

@@ -34,6 +34,8 @@ ROUTES: list[tuple[str, str, str, dict | None]] = [
     ("GET", "/api/extrinsics/diff?a=1&b=2", "reader", None),
     ("GET", f"/api/extrinsics/{VERSION}", "reader", None),
     ("GET", f"/api/calibrations/{VERSION}/report", "reader", None),
+    ("GET", f"/api/calibrations/{VERSION}/residuals", "reader", None),
+    ("GET", f"/api/calibrations/{VERSION}/cloud", "reader", None),
     ("POST", f"/api/extrinsics/{VERSION}/activate", "operator", None),
     ("GET", "/api/cameras", "operator", None),
     ("GET", f"/api/cameras/{SERIAL}/preview", "operator", None),

@@ -188,3 +188,15 @@ def test_bad_grid_file_is_named(
     grid.write_text(text)
     assert main(["tune", str(quick_set), "--grid", str(grid)]) == 1
     assert named in capsys.readouterr().err
+
+
+def test_booth_frame_export_needs_a_document_that_has_one(
+    calibrated: tuple[Path, Path], capsys: pytest.CaptureFixture
+) -> None:
+    out = calibrated[0]
+    stored = json.loads(out.read_text())
+    assert "booth_frame" not in stored and not any("T_booth_from_camera" in c for c in stored["cameras"])
+
+    assert main(["export", str(out), "--format", "calibmarker", "--frame", "booth"]) == 1
+    error = capsys.readouterr().err
+    assert str(out) in error and "--frame booth" in error

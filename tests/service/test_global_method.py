@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from calibration.metrics import ground_truth_errors
@@ -22,6 +23,10 @@ MAX_ROTATION_DEG = 0.15
 MAX_TRANSLATION_MM = 3.5
 PAPER_RATIO = 0.6  # "clearly better": at most this fraction of the paper's worst camera
 SCALE_TOLERANCE = 0.003  # the quick booth's 8 positions pin each scale to ~0.1-0.2 %
+# Booth frame on the quick booth: its floor is seen by the top row only, each camera within ~1 mm /
+# 0.05 deg of the truth and its scale within 0.05 %; the floor fit lands within ~1-2 mm and ~0.03 deg.
+MAX_UP_ERROR_DEG = 0.1
+MAX_HEIGHT_ERROR_MM = 4.0
 
 
 @pytest.fixture(scope="module")
@@ -101,3 +106,29 @@ def test_cli_switches_method_and_depth_self_calibration(quick_set: Path, tmp_pat
         c.depth_correction is not None and c.depth_correction["model"] == "scale" for c in rigid_document.cameras
     )
     assert all(c.depth_correction is None and c.verdict == UNCHECKED for c in paper_document.cameras)
+
+
+def test_cli_booth_frame_puts_every_camera_at_its_true_height(quick_set: Path, tmp_path: Path) -> None:
+    out, report, exported = tmp_path / "booth.json", tmp_path / "report", tmp_path / "booth.cfg"
+    assert main(["calibrate", str(quick_set), "--out", str(out), "--frame", "booth", "--report", str(report)]) == 0
+    document = load_extrinsics(out)
+    world_from_camera = json.loads((quick_set / "ground_truth.json").read_text())["T_world_from_camera"]
+    frame = document.booth_frame
+
+    assert frame is not None and frame.cameras and 0 < frame.floor_rms_mm < 10
+    reference_from_booth = np.linalg.inv(frame.matrix)
+    up = np.asarray(world_from_camera[document.reference_camera])[:3, :3].T @ [0.0, 0.0, 1.0]
+    assert np.degrees(np.arccos(min(1.0, up @ reference_from_booth[:3, 2]))) < MAX_UP_ERROR_DEG
+    for camera in document.cameras:
+        booth_from_camera = np.asarray(camera.T_booth_from_camera)
+        np.testing.assert_allclose(booth_from_camera, frame.matrix @ camera.matrix, atol=1e-9)
+        height_error_mm = (booth_from_camera[2, 3] - world_from_camera[camera.serial][2][3]) * 1000
+        assert abs(height_error_mm) < MAX_HEIGHT_ERROR_MM, (camera.serial, height_error_mm)
+    assert "## Booth frame (floor fit)" in (report / "report.md").read_text()
+    assert "## Scene planes (floor, walls) in the global solve" in (report / "report.md").read_text()
+
+    assert main(["export", str(out), "--format", "calibmarker", "--frame", "booth", "--out", str(exported)]) == 0
+    entries = dict(line.split("=", 1) for line in exported.read_text().splitlines())
+    for index, camera in enumerate(document.cameras):
+        values = np.array([float(v) for v in entries[f"matCam:{index}"].split(",")]).reshape(4, 4)
+        np.testing.assert_allclose(values, np.asarray(camera.T_booth_from_camera), atol=1e-8)
