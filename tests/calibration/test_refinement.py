@@ -18,6 +18,7 @@ from calibration.refinement import (
     OUTLIER_PREFIX,
     CameraState,
     GlobalRefinement,
+    Problem,
     RefinementParams,
     assemble_result,
     build_problem,
@@ -89,6 +90,24 @@ def global_solution() -> CalibrationResult:
     return assemble_result(paper_solution(), global_details(), booth.rows, _intrinsics(booth))
 
 
+def assert_jacobian_matches_finite_differences(problem: Problem) -> None:
+    """The analytic Jacobian, with and without the preconditioner, against central differences,
+    away from the start (where the left Jacobians are not the identity)."""
+    layout = make_layout(problem)
+    sparsity = make_sparsity(problem, layout)
+    x = initial_vector(problem, layout) + np.random.default_rng(1).normal(0, 1e-2, layout.size)
+    for preconditioner in (None, make_preconditioner(problem, layout, x)):
+        matrix = preconditioner.matrix.toarray() if preconditioner else np.eye(layout.size)
+        analytic = jacobian_matrix(problem, layout, sparsity, x, preconditioner).toarray()
+        step = JACOBIAN_STEP * matrix
+        numeric = np.column_stack([
+            (residual_vector(problem, layout, x + step[:, j]) - residual_vector(problem, layout, x - step[:, j]))
+            / (2 * JACOBIAN_STEP)
+            for j in range(layout.size)
+        ])
+        np.testing.assert_allclose(analytic, numeric, atol=JACOBIAN_TOLERANCE * np.abs(numeric).max())
+
+
 def test_analytic_jacobian_matches_finite_differences() -> None:
     booth = make_booth()
     params = RefinementParams(max_points_per_face=4, min_field_observations=1)
@@ -96,24 +115,7 @@ def test_analytic_jacobian_matches_finite_differences() -> None:
     problem = build_problem(
         booth.observations[:40], cameras, cubes, symmetries, booth.reference, params, _intrinsics(booth)
     )
-    layout = make_layout(problem)
-    sparsity = make_sparsity(problem, layout)
-    rng = np.random.default_rng(1)
-    x = initial_vector(problem, layout) + rng.normal(0, 1e-2, layout.size)  # away from the start: J_l != I
-    for preconditioner in (None, make_preconditioner(problem, layout, x)):
-        matrix = preconditioner.matrix.toarray() if preconditioner else np.eye(layout.size)
-        analytic = jacobian_matrix(problem, layout, sparsity, x, preconditioner).toarray()
-        numeric = np.column_stack(
-            [
-                (
-                    residual_vector(problem, layout, x + JACOBIAN_STEP * matrix[:, j])
-                    - residual_vector(problem, layout, x - JACOBIAN_STEP * matrix[:, j])
-                )
-                / (2 * JACOBIAN_STEP)
-                for j in range(layout.size)
-            ]
-        )
-        np.testing.assert_allclose(analytic, numeric, atol=JACOBIAN_TOLERANCE * np.abs(numeric).max())
+    assert_jacobian_matches_finite_differences(problem)
 
 
 def test_finite_differences_on_the_sparsity_pattern_reach_the_same_optimum() -> None:

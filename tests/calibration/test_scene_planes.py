@@ -19,13 +19,7 @@ from calibration.refinement import (
     GlobalRefinement,
     RefinementParams,
     build_problem,
-    initial_vector,
-    jacobian_matrix,
-    make_layout,
-    make_preconditioner,
-    make_sparsity,
     refine_global_details,
-    residual_vector,
 )
 from calibration.scene_planes import (
     ScenePlane,
@@ -40,11 +34,10 @@ from calibration.scene_planes import (
 from calibration.transforms import invert_transform, make_transform
 from tests.calibration.synthetic import SyntheticBooth, room_depth, room_planes_world
 from tests.calibration.test_depth_model import INTRINSICS, distorted_booth, recovered
+from tests.calibration.test_refinement import assert_jacobian_matches_finite_differences
 
 MAX_NORMAL_ERROR_DEG = 0.5  # 2000 points with 3-6 mm noise over metres: the fit is within a few hundredths
 MAX_OFFSET_ERROR_M = 0.004
-JACOBIAN_STEP = 1e-7
-JACOBIAN_TOLERANCE = 1e-5  # relative to the largest entry
 FIELD_IMPROVEMENT = 0.8  # with the walls and floor, the field's error over the whole image drops at least this much
 CUBE_WINDOW = (slice(180, 300), slice(350, 500))  # where the cube would be: excluded from the planes
 FAST_POINTS_PER_FACE = 100
@@ -195,23 +188,7 @@ def test_analytic_jacobian_with_planes_matches_finite_differences() -> None:
     intrinsics = {serial: INTRINSICS for row in booth.rows for serial in row}
     problem = build_problem(booth.observations[:40], cameras, cubes, symmetries, booth.reference, params, intrinsics)
     assert len(problem.plane_offsets) >= 3 and len(problem.plane_points) > 0
-    layout = make_layout(problem)
-    sparsity = make_sparsity(problem, layout)
-    x = initial_vector(problem, layout) + np.random.default_rng(1).normal(0, 1e-2, layout.size)
-    for preconditioner in (None, make_preconditioner(problem, layout, x)):
-        matrix = preconditioner.matrix.toarray() if preconditioner else np.eye(layout.size)
-        analytic = jacobian_matrix(problem, layout, sparsity, x, preconditioner).toarray()
-        numeric = np.column_stack(
-            [
-                (
-                    residual_vector(problem, layout, x + JACOBIAN_STEP * matrix[:, j])
-                    - residual_vector(problem, layout, x - JACOBIAN_STEP * matrix[:, j])
-                )
-                / (2 * JACOBIAN_STEP)
-                for j in range(layout.size)
-            ]
-        )
-        np.testing.assert_allclose(analytic, numeric, atol=JACOBIAN_TOLERANCE * np.abs(numeric).max())
+    assert_jacobian_matches_finite_differences(problem)
 
 
 @cache

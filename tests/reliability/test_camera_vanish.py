@@ -7,16 +7,12 @@ from __future__ import annotations
 
 import threading
 import time
-from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-
-import pytest
 
 from cameras.interface import Fault, FaultKind
 from cameras.playback_backend import IsolatedPool, PlaybackBackend
 from tests.reliability.test_disk_full import Service, running_service
-from tests.service.test_api import quick_recordings
 
 VANISHING = "213622070203"  # row 2, column 3
 VANISHES_IN_CAPTURE = 2  # the second burst loses it after one frame; it is back for the third
@@ -50,18 +46,6 @@ def read_until(service: Service, stop: threading.Event, reads: Reads, path: str)
             return
         with reads.lock:
             reads.done.append((path, status, started, time.monotonic()))
-
-
-@pytest.fixture(scope="module")
-def recordings(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return quick_recordings(tmp_path_factory)
-
-
-@pytest.fixture(scope="module")
-def read_pool() -> Iterator[IsolatedPool]:
-    pool = IsolatedPool(workers=2)
-    yield pool
-    pool.shutdown()
 
 
 def camera_states(service: Service) -> dict[str, str]:

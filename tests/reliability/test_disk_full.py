@@ -37,7 +37,6 @@ from service.auth import create_token
 from service.publishing import GateVerdict
 from service.settings import load_settings
 from service.store import Role, open_store
-from tests.service.test_api import quick_recordings
 from tests.service.test_worker import truth_document
 
 with warnings.catch_warnings():  # starlette prefers httpx2; httpx is what this project installs
@@ -152,18 +151,6 @@ class DiskFillingBooth:
 
     def close(self) -> None:
         self.inner.close()
-
-
-@pytest.fixture(scope="module")
-def recordings(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return quick_recordings(tmp_path_factory)
-
-
-@pytest.fixture(scope="module")
-def read_pool() -> Iterator[IsolatedPool]:
-    pool = IsolatedPool(workers=2)
-    yield pool
-    pool.shutdown()
 
 
 @pytest.fixture

@@ -60,6 +60,7 @@ from service.publishing import GateVerdict, Publisher
 from service.settings import Settings, load_settings
 from service.store import JobStatus, Store
 from service.worker import CalibrateHandler, JobContext, JobOutcome, JobSpec, enqueue_calibration, run_in_job_process
+from tests.service.test_worker import group_members
 
 REPO = Path(__file__).resolve().parents[2]
 SCENARIO, SEED = "quick", 11  # the booth of tests/service (12 cameras, 424 x 240)
@@ -365,19 +366,6 @@ class Zygote:
         return line
 
 
-def _group_members(group: int) -> list[int]:
-    """Live (non-zombie) processes in a process group."""
-    members = []
-    for stat in Path("/proc").glob("[0-9]*/stat"):
-        try:
-            fields = stat.read_text().rsplit(")", 1)[1].split()
-        except OSError:
-            continue
-        if int(fields[2]) == group and fields[0] != "Z":
-            members.append(int(stat.parent.name))
-    return members
-
-
 @dataclass
 class Ledger:
     """What the data folder held after earlier kills: it must survive every later one."""
@@ -546,7 +534,7 @@ def kill_once(zygote: Zygote, board: PhaseBoard, command: dict[str, Any], target
     assert os.WIFSIGNALED(status) and os.WTERMSIG(status) == signal.SIGKILL, \
         f"the child exited with status {status} before the kill:\n{zygote.tail()}"
     deadline = time.monotonic() + SETTLE_S
-    while _group_members(pid):
+    while group_members(pid):
         assert time.monotonic() < deadline, "processes of the killed service survived"
         time.sleep(POLL_S * 100)
     return landed

@@ -244,12 +244,12 @@ def _run_and_kill(data: Path, hold_publish: bool, reached: Callable[[Store], boo
         process.wait()
         store.close()
     deadline = time.monotonic() + KILL_WAIT_S
-    while _group_members(process.pid) and time.monotonic() < deadline:
+    while group_members(process.pid) and time.monotonic() < deadline:
         time.sleep(POLL_S)
-    assert _group_members(process.pid) == [], "processes of the killed worker survived"
+    assert group_members(process.pid) == [], "processes of the killed worker survived"
 
 
-def _group_members(group: int) -> list[int]:
+def group_members(group: int) -> list[int]:
     """Live (non-zombie) processes in a process group."""
     members = []
     for stat in Path("/proc").glob("[0-9]*/stat"):
