@@ -11,6 +11,7 @@ from typing import Any, Generic, Literal, TypeVar
 from pydantic import BaseModel, ConfigDict, Field
 
 from service.auth import Principal
+from service.pipeline import METHODS
 from service.publishing import VersionDiff
 from service.store import (
     CurrentRecord,
@@ -45,7 +46,8 @@ class CaptureRequest(_Request):
 
 
 class CalibrateRequest(_Request):
-    method: str | None = Field(None, description="calibration method (default: the service's setting)")
+    method: str | None = Field(None, description="calibration method (default: the service's setting)",
+                               json_schema_extra={"enum": [*METHODS, None]})  # checked by the worker's enqueue
 
 
 class TokenCreate(_Request):

@@ -14,6 +14,7 @@ the same data folder.
 
 from __future__ import annotations
 
+import uuid
 import warnings
 from collections import Counter
 from collections.abc import Iterator
@@ -50,7 +51,8 @@ EXAMPLES_PER_OPERATION = [
     pytest.param(RELIABILITY_EXAMPLES, id=str(RELIABILITY_EXAMPLES), marks=pytest.mark.reliability),
 ]
 STREAM_TIMEOUT_S = 0.5  # GET /api/events follows the stream: read what comes within this long
-# fast captures (tiny images), never exhausted: a simulated booth that ran out of captures answers 503
+# fast captures (tiny images), never exhausted (99 per height, the most a scenario has): a simulated
+# booth that ran out of captures answers 503
 SCENARIO = """base = "quick"
 name = "api-schema"
 [depth]
@@ -60,7 +62,7 @@ height = 48
 width = 64
 height = 48
 [cube]
-captures_per_height = 20
+captures_per_height = 99
 """
 # another part's routes, whose error responses are not declared yet: strict, so this goes when they are
 PUBLIC = {("GET", "/api/health")}
@@ -166,6 +168,10 @@ def test_every_operation_conforms_and_never_fails_on_the_server(api: Any, servic
               suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much])
     @given(case=cases)
     def call(case: Case) -> None:
+        for header in [name for name in case.headers or {} if name.lower() == "idempotency-key"]:
+            # a fresh key: reusing one for a different request is answered 422, as the IETF
+            # Idempotency-Key draft says, which schemathesis would take for valid data refused
+            case.headers[header] = uuid.uuid4().hex
         statuses[case.call_and_validate(headers=auth, **stream).status_code] += 1
 
     statuses: Counter[int] = Counter()
