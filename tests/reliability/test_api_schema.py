@@ -64,7 +64,6 @@ height = 48
 [cube]
 captures_per_height = 99
 """
-# another part's routes, whose error responses are not declared yet: strict, so this goes when they are
 PUBLIC = {("GET", "/api/health")}
 WRONG_TOKEN = "booth_000000000000_forged"
 
@@ -147,8 +146,7 @@ def api(service: Service) -> Any:
     return schema
 
 
-@pytest.mark.parametrize(("method", "path"), [
-    pytest.param(method, path, id=f"{method} {path}") for method, path in OPERATIONS])
+@pytest.mark.parametrize(("method", "path"), OPERATIONS, ids=[f"{method} {path}" for method, path in OPERATIONS])
 @pytest.mark.parametrize("examples", EXAMPLES_PER_OPERATION)
 def test_every_operation_conforms_and_never_fails_on_the_server(api: Any, service: Service, method: str, path: str,
                                                                 examples: int) -> None:

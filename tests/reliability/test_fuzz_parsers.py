@@ -72,7 +72,7 @@ def _refused_by_validation(error: Exception) -> bool:
 
 
 @pytest.fixture(scope="module")
-def recordings(tmp_path_factory: pytest.TempPathFactory) -> dict[str, bytes]:
+def seeds(tmp_path_factory: pytest.TempPathFactory) -> dict[str, bytes]:
     """A valid small .bag and .db3, written by the project's own writers: the binary seeds."""
     folder = tmp_path_factory.mktemp("seeds")
     recording = make_recording(np.random.default_rng(9), **SMALL_IMAGES)
@@ -137,9 +137,9 @@ def test_booth_toml_that_is_a_folder_is_a_clear_error(tmp_path: Path) -> None:
 
 @pytest.mark.parametrize("suffix", [".bag", ".db3"])
 @pytest.mark.parametrize("examples", COUNTS)
-def test_container_facts_are_read_or_the_file_is_named(tmp_path: Path, recordings: dict[str, bytes], suffix: str,
+def test_container_facts_are_read_or_the_file_is_named(tmp_path: Path, seeds: dict[str, bytes], suffix: str,
                                                         examples: int) -> None:
-    seed = recordings[suffix]
+    seed = seeds[suffix]
     fields = ros1_header_fields(seed) if suffix == ".bag" else sqlite_header_fields()
     path = tmp_path / f"213622070101{suffix}"
     counts = {"parsed": 0, "refused": 0}
@@ -156,9 +156,9 @@ def test_container_facts_are_read_or_the_file_is_named(tmp_path: Path, recording
 
 
 @pytest.mark.parametrize("suffix", [".bag", ".db3"])
-def test_the_header_fields_found_are_the_formats_own(recordings: dict[str, bytes], suffix: str) -> None:
+def test_the_header_fields_found_are_the_formats_own(seeds: dict[str, bytes], suffix: str) -> None:
     """The overwrite mutation lands on lengths and integer fields, not on arbitrary bytes."""
-    seed = recordings[suffix]
+    seed = seeds[suffix]
     if suffix == ".bag":
         fields = ros1_header_fields(seed)
         header_len = int.from_bytes(seed[13:17], "little")
@@ -325,12 +325,12 @@ LZ4_FRAME_MAGIC = b"\x04\x22\x4d\x18"
     (".db3", (b"CREATE INDEX", b"\x80REATE INDEX")),  # sqlite3: UnicodeDecodeError reading the schema
     (".bag", (LZ4_FRAME_MAGIC, b"\x00" * 4)),  # lz4: RuntimeError
 ], ids=["db3-schema-not-utf8", "bag-chunk-not-lz4"])
-def test_damage_the_fuzzer_found_is_a_clear_error(tmp_path: Path, recordings: dict[str, bytes], suffix: str,
+def test_damage_the_fuzzer_found_is_a_clear_error(tmp_path: Path, seeds: dict[str, bytes], suffix: str,
                                                   damage: tuple[bytes, bytes]) -> None:
     """Found by the fuzzer: sqlite3 and lz4 raise their own exception types, not DatabaseError or ReaderError."""
-    assert damage[0] in recordings[suffix]
+    assert damage[0] in seeds[suffix]
     path = tmp_path / f"213622070101{suffix}"
-    path.write_bytes(recordings[suffix].replace(*damage, 1))
+    path.write_bytes(seeds[suffix].replace(*damage, 1))
 
     with pytest.raises(RecordingError, match="cannot be opened as a ROS") as raised:
         container_facts(path)
