@@ -58,6 +58,7 @@ def demo(standard_set: Path, tmp_path: Path) -> Iterator[tuple[str, str]]:
         except subprocess.TimeoutExpired:
             process.kill()
             process.wait()
+        process.stdout.close()
 
 
 def _wait_for_token(process: subprocess.Popen[str]) -> str:

@@ -19,6 +19,7 @@ from calibration.rgbd import INVALID_DEPTH_RAW, RGBDFrame
 MIN_POINTS_FOR_NORMALS = 3  # a plane through fewer points has no defined normal
 CAMERA_CENTRE = np.zeros(3)  # the depth sensor's origin, where every normal must point to
 NORMAL_NEIGHBOURS = 20  # ~ a 10 mm patch at 1 m: smooths 1 mm noise, blurs edges little
+SORTING_NETWORK_MAX_FRAMES = 16  # beyond it the network's F^2 / 2 image operations cost more than a sort
 
 
 @dataclass(frozen=True, slots=True)
@@ -88,7 +89,7 @@ def median_depth(frames: Sequence[RGBDFrame], min_valid_fraction: float = 0.5) -
     if len(frames) == 1:
         return stack[0]
     # Sorting puts the zeros (no data) first, so the valid values of each pixel are the tail.
-    stack.sort(axis=0)
+    _sort_frames(stack)
     count = len(frames)
     valid = np.count_nonzero(stack, axis=0)
     low = np.clip(count - valid + (valid - 1) // 2, 0, count - 1)
@@ -98,6 +99,21 @@ def median_depth(frames: Sequence[RGBDFrame], min_valid_fraction: float = 0.5) -
     median = ((lower + upper + 1) // 2).astype(np.uint16)
     enough = valid >= max(1, min_valid_fraction * count)
     return np.where(enough, median, 0).astype(np.uint16)
+
+
+def _sort_frames(stack: np.ndarray) -> None:
+    """Sort a burst (F, H, W) along its frames axis in place. A short burst goes through an odd-even
+    transposition network of whole-image min/max: for 4 frames of 848 x 480 that took 1 ms where
+    ``np.sort(axis=0)``, striding across images, took 19 ms."""
+    count = len(stack)
+    if count > SORTING_NETWORK_MAX_FRAMES:
+        stack.sort(axis=0)
+        return
+    for round_index in range(count):
+        for i in range(round_index % 2, count - 1, 2):
+            low = np.minimum(stack[i], stack[i + 1])
+            np.maximum(stack[i], stack[i + 1], out=stack[i + 1])
+            stack[i] = low
 
 
 def cube_point_cloud(

@@ -5,6 +5,7 @@ runs on it as it is::
 
     <session>/booth.toml                 written once, from the backend's booth
     <session>/h<NN>-c<K>/<serial>.bag    one recording per camera per capture
+    <session>/h<NN>-c<K>/<serial>.features.npz   its feature extraction (``SummaryLevel.FACES``)
 
 A capture is written into a hidden staging folder of the session (``.h<NN>-<token>.incomplete``,
 which recording-set readers skip), every file durably (temp file, fsync, rename, fsync of the
@@ -22,8 +23,10 @@ out of space (ENOSPC, EDQUOT) abandons the whole capture, removing what it wrote
 :class:`CaptureStorageError`.
 
 A per-camera summary says how many frames were kept, the depth fill rate and whether the cube was
-found (the calibration's segmentation, the default) or seen with three faces (its whole cube model,
-``SummaryLevel.FACES``: at 848 x 480 that alone costs more than the 3 s a 12-camera capture may take).
+found (the calibration's segmentation, the default) or seen with three faces (the calibration's
+whole feature extraction on the burst, ``SummaryLevel.FACES``, about 0.15 s per camera at 848 x 480;
+the service's level: its result is kept beside the recording, ``cameras.observation_cache``, and the
+calibration uses it instead of reading and extracting the recording again).
 """
 
 from __future__ import annotations
@@ -44,7 +47,7 @@ from pathlib import Path
 import numpy as np
 
 from calibration.errors import CalibrationError
-from calibration.features import FeatureParams, observe_cube_with_diagnostics
+from calibration.features import FeatureParams
 from calibration.observation import CubeObservation
 from calibration.rgbd import INVALID_DEPTH_RAW
 from calibration.segmentation import segment_cube
@@ -52,7 +55,8 @@ from cameras.bag_writer import write_bag
 from cameras.booth_config import BOOTH_FILE, BoothConfig, booth_config_to_toml, load_booth_config
 from cameras.errors import BoothConfigError, CameraDeviceError, CameraError, CaptureError, RecordingError
 from cameras.interface import CameraBackend, CameraResult, capture_settings, register_backend
-from cameras.recording import Recording
+from cameras.observation_cache import extract_and_keep
+from cameras.recording import Recording, as_stored
 
 TEMP_SUFFIX = ".tmp"  # recording sets ignore anything but .bag/.db3, so a stray temp file is harmless
 INCOMPLETE_SUFFIX = ".incomplete"  # hidden folders of a capture being written or being removed
@@ -84,7 +88,7 @@ class CaptureStorageError(CameraError):
 class SummaryLevel(StrEnum):
     """How much of the calibration's feature extraction a capture's summary runs per camera."""
 
-    FACES = "faces"  # the cube model on one frame: seen with three faces or not (0.2-0.6 s per 848x480 frame)
+    FACES = "faces"  # the whole feature extraction on the burst, kept for the calibration (~0.15 s per camera)
     SEGMENTATION = "segmentation"  # the cube region only (~0.03 s per frame): seen or not; the default
     NONE = "none"  # frames and fill rate only
 
@@ -291,20 +295,20 @@ def depth_fill_rate(recording: Recording) -> float:
     return float(np.mean(rates)) if rates else 0.0
 
 
-def summarise(
-    recording: Recording, path: Path, position: str, level: SummaryLevel, params: FeatureParams, edge_m: float
-) -> CameraSummary:
-    """The summary of one camera's written burst; the cube check runs on the burst's middle frame."""
+def summarise(recording: Recording, path: Path, level: SummaryLevel, params: FeatureParams, edge_m: float,
+              depth_scale_factor: float) -> CameraSummary:
+    """The summary of one camera's burst written to ``path``. ``SEGMENTATION`` checks the burst's
+    middle frame; ``FACES`` runs the calibration's feature extraction on the whole burst and keeps
+    its result beside the file (``cameras.observation_cache``), so the calibration need not repeat it."""
     frames = recording.frames()
     base = CameraSummary(recording.serial, path, len(frames), depth_fill_rate(recording))
     if level == SummaryLevel.NONE or not frames:
         return base
-    frame = frames[len(frames) // 2]
     try:
         if level == SummaryLevel.SEGMENTATION:
-            mask = segment_cube(frame, params.segmentation)
+            mask = segment_cube(frames[len(frames) // 2], params.segmentation)
             return _with(base, cube_seen=mask.found, note=mask.reason or "")
-        diagnostics = observe_cube_with_diagnostics([frame], position, edge_m=edge_m, params=params)
+        diagnostics = extract_and_keep(recording, path, params, edge_m, depth_scale_factor)
     except CalibrationError as error:
         return _with(base, cube_seen=False, three_faces=False, note=str(error))
     seen = diagnostics.mask is not None and diagnostics.mask.found
@@ -317,11 +321,10 @@ def _with(summary: CameraSummary, **changes: object) -> CameraSummary:
     return dataclasses.replace(summary, **changes)  # type: ignore[arg-type]
 
 
-def _advisory_summary(
-    recording: Recording, path: Path, position: str, level: SummaryLevel, params: FeatureParams, edge_m: float
-) -> CameraSummary:
+def _advisory_summary(recording: Recording, path: Path, level: SummaryLevel, params: FeatureParams, edge_m: float,
+                      depth_scale_factor: float) -> CameraSummary:
     try:
-        return summarise(recording, path, position, level, params, edge_m)
+        return summarise(recording, path, level, params, edge_m, depth_scale_factor)
     except Exception as error:  # the summary only advises: its failure must not undo a written capture
         return CameraSummary(recording.serial, path, len(recording.depth.images), note=f"summary failed: {error!r}")
 
@@ -436,9 +439,8 @@ class CaptureManager:
                         continue  # the capture is lost: the rest of the burst is drained, not written
                     else:
                         assert result.recording is not None  # a result without an error holds a recording
-                        stored[result.serial] = pool.submit(
-                            self._store, result.serial, result.recording, folder, booth.cube_edge_m
-                        )
+                        stored[result.serial] = pool.submit(self._store, result.serial, result.recording, folder,
+                                                            booth)
             except CameraError as error:  # the backend itself gave up mid-burst: the rest share its error
                 for serial in booth.serials:
                     if serial not in stored and serial not in failures:
@@ -457,19 +459,21 @@ class CaptureManager:
                 fail(serial, CameraDeviceError(serial, "the backend returned no result for this camera"))
         return summaries, failures
 
-    def _store(self, serial: str, recording: Recording, folder: Path, edge_m: float) -> CameraSummary:
+    def _store(self, serial: str, recording: Recording, folder: Path, booth: BoothConfig) -> CameraSummary:
         """Write one camera's burst durably, then summarise it; raises CameraDeviceError if the write
         fails, CaptureStorageError if it ran out of space."""
         path = folder / f"{serial}.bag"
         if recording.serial != serial:
             raise CameraDeviceError(serial, f"the burst was recorded by camera {recording.serial}")
+        recording = as_stored(recording)  # summarised and kept exactly as the file will hold it
         try:
             write_recording_durably(path, recording)
         except (RecordingError, OSError) as error:
             if out_of_space(error):
                 raise self._storage_error(f"camera {serial}: writing {path} failed: {error}") from error
             raise CameraDeviceError(serial, f"writing {path.name} failed: {error}") from error
-        return _advisory_summary(recording, path, folder.name, self._summary, self._params, edge_m)
+        return _advisory_summary(recording, path, self._summary, self._params, booth.cube_edge_m,
+                                 booth.depth_scale.get(serial, 1.0))
 
 
 def _moved(summary: CameraSummary, folder: Path) -> CameraSummary:

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -83,3 +83,27 @@ class Recording:
                 )
             )
         return paired
+
+
+def _float32(value: float) -> float:
+    return float(np.float32(value))
+
+
+def _stored_intrinsics(intrinsics: Intrinsics) -> Intrinsics:
+    coeffs = tuple(_float32(c) for c in intrinsics.coeffs)
+    return replace(intrinsics, fx=_float32(intrinsics.fx), fy=_float32(intrinsics.fy), ppx=_float32(intrinsics.ppx),
+                   ppy=_float32(intrinsics.ppy), coeffs=coeffs)  # type: ignore[arg-type]
+
+
+def as_stored(recording: Recording) -> Recording:
+    """The recording with its calibration as a ``.bag`` / ``.db3`` holds it: librealsense keeps depth
+    scale, intrinsics and extrinsics as float32. A capture extracts features from this form, so what
+    it keeps matches what reading the file back gives (a live camera's values are float32 already)."""
+    color = recording.color_intrinsics
+    return replace(
+        recording,
+        depth_scale=_float32(recording.depth_scale),
+        depth_intrinsics=_stored_intrinsics(recording.depth_intrinsics),
+        color_intrinsics=_stored_intrinsics(color) if color is not None else None,
+        color_from_depth=recording.color_from_depth.astype(np.float32).astype(np.float64),
+    )

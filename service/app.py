@@ -66,7 +66,7 @@ from service.auth import (
 )
 from service.exports import write_text_atomically
 from service.nightly import CronSchedule, NightlyHandler, NightlyScheduler, parse_cron, start_night
-from service.pipeline import DEFAULT_METHOD, segmentation_params
+from service.pipeline import DEFAULT_METHOD, booth_feature_params
 from service.publishing import GateMargins, Publisher, PublishError
 from service.settings import Settings, SettingsError
 from service.store import (
@@ -562,7 +562,7 @@ def build_context(settings: Settings, backend: CameraBackend | None = None) -> S
     worker = Worker(store, publisher, worker_config(settings),
                     {JobKind.CALIBRATE: CalibrateHandler(), JobKind.NIGHTLY: NightlyHandler()})
     tap = PreviewTap(backend if backend is not None else open_backend(settings))
-    params = FeatureParams(segmentation=segmentation_params(tap.booth))
+    params = booth_feature_params(tap.booth)
     desk = CaptureDesk(store, tap, settings.sessions_dir, params, settings.min_free_bytes)
     schedule = parse_cron(settings.nightly_cron) if settings.nightly_cron else None
     secret = settings.admin_token.get_secret_value().strip() if settings.admin_token else ""

@@ -10,7 +10,6 @@ from pathlib import Path
 import numpy as np
 
 from calibration.depth_model import DepthCorrection, correct_observations
-from calibration.features import FeatureParams
 from calibration.metrics import ground_truth_errors, hausdorff_distance, wasserstein_distance
 from calibration.observation import CubeObservation
 from calibration.refinement import RefinementParams
@@ -28,11 +27,11 @@ from service.extrinsics_document import (
 )
 from service.pipeline import (
     CalibrationRun,
+    booth_feature_params,
     depth_intrinsics,
     extract_observations,
     run_booth_frame,
     run_calibration,
-    segmentation_params,
 )
 from service.progress import ProgressBar
 from service.report import write_report
@@ -94,7 +93,7 @@ def _cube_clouds(recordings: Path, transforms: list[dict[str, np.ndarray]], work
                  corrections: list[Mapping[str, DepthCorrection]] | None = None) -> list[tuple[np.ndarray, np.ndarray]]:
     """Merged cube clouds of a recording set under each calibration (with its depth corrections)."""
     recording_set = open_recording_set(recordings)
-    params = FeatureParams(segmentation=segmentation_params(recording_set.booth))
+    params = booth_feature_params(recording_set.booth)
     outcomes = extract_observations(recording_set, params, workers, ProgressBar("  features"))
     observations = [o.result for o in outcomes if isinstance(o.result, CubeObservation)]
     order = list(recording_set.booth.serials)

@@ -34,7 +34,6 @@ import numpy as np
 from calibration.camera_model import Intrinsics
 from calibration.cube_symmetry import nearest_symmetry, resolve_labelling, symmetry_transforms
 from calibration.depth_model import DepthCorrection, correct_observations
-from calibration.features import FeatureParams
 from calibration.graph_calibration import GraphParams, calibrate_paper
 from calibration.observation import CubeObservation, RejectedObservation
 from calibration.refinement import RefinementParams
@@ -43,7 +42,7 @@ from cameras.errors import CameraError
 from cameras.recording_set import RecordingSet, open_recording_set
 from service.calibration_views import calibration_views
 from service.extrinsics_document import ExtrinsicsDocument, document_from_result
-from service.pipeline import depth_intrinsics, extract_observations, refine, segmentation_params
+from service.pipeline import booth_feature_params, depth_intrinsics, extract_observations, refine
 from service.publishing import CameraScore, Publisher, current_decision, quality_gate
 from service.store import JobRecord, JobStatus, NightlyRunRecord, ServiceError, Store, utc_now
 from service.worker import JobContext, JobKind, JobOutcome, JobRefusedError, JobSpec, Worker, check_usable
@@ -352,7 +351,7 @@ def recalibrate(session_observations: Sequence[CubeObservation], rejected: Seque
 def _observations(recordings: RecordingSet, workers: int, context: JobContext,
                   stage: str) -> tuple[list[CubeObservation], list[RejectedObservation], dict[str, Intrinsics]]:
     context.stage(stage)
-    params = FeatureParams(segmentation=segmentation_params(recordings.booth))
+    params = booth_feature_params(recordings.booth)
     outcomes = extract_observations(recordings, params, workers,
                                     lambda done, total: context.progress(stage, done, total))
     found = [o.result for o in outcomes if isinstance(o.result, CubeObservation)]

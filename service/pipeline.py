@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable, Mapping, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, fields, replace
 from pathlib import Path
 
@@ -19,7 +20,7 @@ import numpy as np
 
 from calibration.booth_frame import BoothFrame, booth_frame
 from calibration.camera_model import Intrinsics
-from calibration.features import FeatureParams, observe_cube_with_diagnostics
+from calibration.features import FeatureParams
 from calibration.graph_calibration import GraphParams, calibrate_paper
 from calibration.observation import CubeObservation, RejectedObservation
 from calibration.refinement import RefinementParams, assemble_result, can_refine, refine_global_details
@@ -29,6 +30,7 @@ from calibration.segmentation import SegmentationParams
 from cameras.booth_config import BoothConfig
 from cameras.errors import BoothConfigError, CameraError
 from cameras.isolation import map_isolated
+from cameras.observation_cache import ExtractionKey, load_extraction, observe, recording_sha256
 from cameras.playback import read_recording
 from cameras.recording_set import RecordingSet, open_recording_set
 
@@ -94,42 +96,73 @@ def segmentation_params(booth: BoothConfig) -> SegmentationParams:
     return replace(SegmentationParams(), **overrides)
 
 
+def booth_feature_params(booth: BoothConfig, scene_planes: bool = True) -> FeatureParams:
+    """The feature-extraction settings of a booth (booth.toml's segmentation), with or without its
+    floor and walls; captures extract with exactly these, so calibrations can reuse what they kept."""
+    planes = ScenePlaneParams() if scene_planes else ScenePlaneParams(max_planes=0)
+    return FeatureParams(segmentation=segmentation_params(booth), planes=planes)
+
+
 def observe_recording(path: Path, serial: str, position: str, edge_m: float, depth_scale_factor: float,
-                      params: FeatureParams, seed: int) -> ObservationOutcome:
+                      params: FeatureParams) -> ObservationOutcome:
     """Read one recording and extract the cube from its burst (runs in a worker process)."""
     started = time.perf_counter()
     try:
+        key = ExtractionKey(recording_sha256(path), params, edge_m, depth_scale_factor)
         recording = read_recording(path)
-    except CameraError as error:
+    except (CameraError, OSError) as error:
         return ObservationOutcome(serial, position, RejectedObservation(serial, position, str(error)), {})
     read_s = time.perf_counter() - started
     if recording.serial != serial:
         reason = f"{path}: recorded by camera {recording.serial}, but the file is named for {serial}"
         return ObservationOutcome(serial, position, RejectedObservation(serial, position, reason), {})
-    diagnostics = observe_cube_with_diagnostics(
-        recording.frames(), position, edge_m, depth_scale_factor, params, seed, clock=time.perf_counter
-    )
+    diagnostics = observe(recording.frames(), position, key, clock=time.perf_counter)
     timings = {"read": read_s, **diagnostics.timings_s}
     return ObservationOutcome(serial, position, diagnostics.result, timings, recording.depth_intrinsics)
 
 
+def kept_observation(path: Path, serial: str, position: str, edge_m: float, depth_scale_factor: float,
+                     params: FeatureParams) -> ObservationOutcome | None:
+    """The observation a capture kept beside the recording (``cameras.observation_cache``), if it
+    was made from this very file with these settings; None otherwise."""
+    started = time.perf_counter()
+    try:
+        key = ExtractionKey(recording_sha256(path), params, edge_m, depth_scale_factor)
+    except OSError:
+        return None  # the worker's read names the problem
+    kept = load_extraction(path, key, position)
+    if kept is None or kept.result.serial != serial:
+        return None
+    return ObservationOutcome(serial, position, kept.result, {"kept": time.perf_counter() - started},
+                              kept.depth_intrinsics)
+
+
 def extract_observations(recordings: RecordingSet, params: FeatureParams, workers: int = 2,
                          progress: Callable[[int, int], None] | None = None) -> list[ObservationOutcome]:
-    """Feature extraction for every recording of the set, in ``workers`` processes."""
+    """Feature extraction for every recording of the set: the results captures kept where they
+    match, the rest read and extracted in ``workers`` processes."""
     booth = recordings.booth
     tasks = [
-        (path, serial, position, booth.cube_edge_m, booth.depth_scale.get(serial, 1.0), params, index)
-        for index, (position, files) in enumerate(sorted(recordings.positions.items()))
+        (path, serial, position, booth.cube_edge_m, booth.depth_scale.get(serial, 1.0), params)
+        for position, files in sorted(recordings.positions.items())
         for serial, path in sorted(files.items())
     ]
-    outcomes = []
-    for task, outcome in zip(tasks, map_isolated(observe_recording, tasks, workers, progress), strict=True):
+    with ThreadPoolExecutor(max_workers=max(1, workers)) as pool:  # hashing releases the GIL
+        found = list(pool.map(lambda task: kept_observation(*task), tasks))
+    missing = [index for index, outcome in enumerate(found) if outcome is None]
+    kept = len(tasks) - len(missing)
+    if progress is not None and kept:
+        progress(kept, len(tasks))
+    report = (lambda done, _: progress(kept + done, len(tasks))) if progress is not None else None
+    extracted = map_isolated(observe_recording, [tasks[i] for i in missing], workers, report) if missing else []
+    outcomes = {index: outcome for index, outcome in enumerate(found) if outcome is not None}
+    for index, outcome in zip(missing, extracted, strict=True):
         if isinstance(outcome, BaseException):
-            path, serial, position = task[:3]
+            path, serial, position = tasks[index][:3]
             reason = f"{path}: feature extraction failed: {outcome}"
             outcome = ObservationOutcome(serial, position, RejectedObservation(serial, position, reason), {})
-        outcomes.append(outcome)
-    return outcomes
+        outcomes[index] = outcome
+    return [outcomes[index] for index in range(len(tasks))]
 
 
 def depth_intrinsics(outcomes: Sequence[ObservationOutcome]) -> dict[str, Intrinsics]:
@@ -194,8 +227,7 @@ def run_calibration(root: Path, method: str = DEFAULT_METHOD, workers: int = 2,
     refinement_params = refinement_params or RefinementParams()
     if scene_planes is None:
         scene_planes = method == "global" and refinement_params.scene_planes
-    planes = ScenePlaneParams() if scene_planes else ScenePlaneParams(max_planes=0)
-    params = feature_params or FeatureParams(segmentation=segmentation_params(booth), planes=planes)
+    params = feature_params or booth_feature_params(booth, scene_planes)
     times: dict[str, float] = {}
     started = time.perf_counter()
     outcomes = extract_observations(recordings, params, workers, progress("features") if progress else None)

@@ -50,6 +50,7 @@ import cameras.capture
 from cameras.booth_config import BOOTH_FILE
 from cameras.capture import INCOMPLETE_SUFFIX, POSITION_NAME, TEMP_SUFFIX
 from cameras.interface import SimulatedBooth
+from cameras.observation_cache import CACHE_SUFFIX
 from cameras.recording import DeviceInfo, Recording
 from cameras.recording_set import GROUND_TRUTH_FILE
 from cameras.synth import synthesize
@@ -411,8 +412,10 @@ def check_before_recovery(data: Path, ledger: Ledger) -> None:
     for session in sorted((data / "sessions").iterdir()):
         for name, files in _visible_positions(session).items():
             for file in files:
-                assert file.endswith(".bag") and not file.startswith("."), f"{session.name}/{name}/{file} is visible"
-                _complete_recording(session / name / file, ledger)
+                assert file.endswith((".bag", CACHE_SUFFIX)) and not file.startswith("."), \
+                    f"{session.name}/{name}/{file} is visible"
+                if file.endswith(".bag"):  # a kept extraction is advisory: one that cannot be read is a miss
+                    _complete_recording(session / name / file, ledger)
         for name in _hidden(session):
             assert name.endswith((INCOMPLETE_SUFFIX, TEMP_SUFFIX)), f"{session.name}/{name}: unexpected"
 
@@ -449,11 +452,14 @@ def check_after_recovery(context: ServiceContext, data: Path, ledger: Ledger) ->
         folder = data / "sessions" / session.folder
         recorded = {p.name: p for p in store.positions(session.id)}
         on_disk = _visible_positions(folder)
+        recordings = {name: {f for f in files if not f.endswith(CACHE_SUFFIX)} for name, files in on_disk.items()}
         assert set(on_disk) == set(recorded), f"session {session.id}: folders {sorted(on_disk)} vs store"
         assert _hidden(folder) == [], f"session {session.id}: recovery left {_hidden(folder)}"
         for name, position in recorded.items():
             expected = {c["file"].split("/")[-1] for c in position.cameras if c["ok"]}
-            assert on_disk[name] == expected, f"session {session.id} {name}: files differ from the store's record"
+            assert recordings[name] == expected, f"session {session.id} {name}: files differ from the store's record"
+            kept = {file.removesuffix(CACHE_SUFFIX) + ".bag" for file in on_disk[name] - recordings[name]}
+            assert kept <= expected, f"session {session.id} {name}: kept extractions without a recording"
             ledger.positions[(session.id, name)] = frozenset(expected)
             for file in expected:
                 path = folder / name / file
@@ -463,7 +469,7 @@ def check_after_recovery(context: ServiceContext, data: Path, ledger: Ledger) ->
                     f"{path}: a stored recording changed"
         for (session_id, name), files in ledger.positions.items():
             if session_id == session.id:
-                assert name in recorded and on_disk[name] == files, f"session {session_id} {name} was lost"
+                assert name in recorded and recordings[name] == files, f"session {session_id} {name} was lost"
     versions = {record.version: record.sha256 for record in store.versions()}
     assert all(versions.get(v) == sha for v, sha in ledger.versions.items()), "a stored version changed"
     for version in versions:
