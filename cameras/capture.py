@@ -55,6 +55,7 @@ from cameras.bag_writer import write_bag
 from cameras.booth_config import BOOTH_FILE, BoothConfig, booth_config_to_toml, load_booth_config
 from cameras.errors import BoothConfigError, CameraDeviceError, CameraError, CaptureError, RecordingError
 from cameras.interface import CameraBackend, CameraResult, capture_settings, register_backend
+from cameras.isolation import IsolatedPool
 from cameras.observation_cache import extract_and_keep
 from cameras.recording import Recording, as_stored
 
@@ -339,6 +340,9 @@ class CaptureManager:
     ``frames`` is the burst length (default: booth.toml ``[capture] frames``); ``summary`` how much
     of the feature extraction runs per camera; ``feature_params`` its thresholds; ``min_free_bytes``
     the free space the disk must keep beyond a capture's estimated size for the capture to start.
+    ``extractor``: worker processes for the ``FACES`` summaries once the burst is written (both
+    cores, no shared interpreter lock, and a crash there costs a summary, not the caller);
+    without it they run in this process, one camera after the other.
     """
 
     def __init__(
@@ -350,6 +354,7 @@ class CaptureManager:
         feature_params: FeatureParams | None = None,
         clock: Callable[[], float] = time.perf_counter,
         min_free_bytes: int = 0,
+        extractor: IsolatedPool | None = None,
     ) -> None:
         self._backend = register_backend(backend)
         self._session = Path(session)
@@ -358,6 +363,7 @@ class CaptureManager:
         self._params = feature_params or FeatureParams()
         self._clock = clock
         self._min_free_bytes = min_free_bytes
+        self._extractor = extractor
 
     @property
     def session(self) -> Path:
@@ -383,7 +389,9 @@ class CaptureManager:
         staging = self._session / f".h{height:02d}-{uuid.uuid4().hex[:8]}{INCOMPLETE_SUFFIX}"
         try:
             staging.mkdir()
-            summaries, failures = self._write_all(burst.results, staging, booth)
+            summaries, failures, written = self._write_all(burst.results, staging, booth)
+            if self._summary == SummaryLevel.FACES:
+                summaries |= self._extract(written, booth)
             if not any(summary.path is not None for summary in summaries.values()):
                 shutil.rmtree(staging)  # nothing written: the position's name stays free for the retry
                 folder = self._session / next_position(self._session, height)
@@ -411,10 +419,12 @@ class CaptureManager:
 
     def _write_all(
         self, results: Iterable[CameraResult], folder: Path, booth: BoothConfig
-    ) -> tuple[dict[str, CameraSummary], dict[str, Exception]]:
-        """Write each camera's burst into ``folder``; the summaries and the failures by serial.
-        Raises CaptureStorageError (after draining the burst) when a write ran out of space."""
+    ) -> tuple[dict[str, CameraSummary], dict[str, Exception], dict[str, tuple[Recording, Path]]]:
+        """Write each camera's burst into ``folder``; the summaries, the failures and the written
+        bursts (as stored, with their files) by serial. Raises CaptureStorageError (after draining
+        the burst) when a write ran out of space."""
         summaries: dict[str, CameraSummary] = {}
+        written: dict[str, tuple[Recording, Path]] = {}
         failures: dict[str, Exception] = {}
         stored: dict[str, Future[CameraSummary]] = {}
         full: list[CaptureStorageError] = []
@@ -447,7 +457,7 @@ class CaptureManager:
                         fail(serial, CameraDeviceError(serial, f"not captured: {error}"))
             for serial, future in stored.items():
                 try:
-                    summaries[serial] = future.result()
+                    summaries[serial], written[serial] = future.result()
                 except CameraDeviceError as error:
                     fail(serial, error)
                 except CaptureStorageError as error:
@@ -457,11 +467,31 @@ class CaptureManager:
         for serial in booth.serials:
             if serial not in summaries:
                 fail(serial, CameraDeviceError(serial, "the backend returned no result for this camera"))
-        return summaries, failures
+        return summaries, failures, written
 
-    def _store(self, serial: str, recording: Recording, folder: Path, booth: BoothConfig) -> CameraSummary:
-        """Write one camera's burst durably, then summarise it; raises CameraDeviceError if the write
-        fails, CaptureStorageError if it ran out of space."""
+    def _extract(self, written: dict[str, tuple[Recording, Path]], booth: BoothConfig) -> dict[str, CameraSummary]:
+        """The ``FACES`` summaries of the written bursts (each keeps its extraction beside its file)."""
+        tasks = [
+            (recording, path, SummaryLevel.FACES, self._params, booth.cube_edge_m, booth.depth_scale.get(serial, 1.0))
+            for serial, (recording, path) in written.items()
+        ]
+        if self._extractor is None:
+            results: list[object] = [_advisory_summary(*task) for task in tasks]
+        else:
+            results = self._extractor.map(_advisory_summary, tasks)
+        summaries = {}
+        for (serial, (recording, path)), result in zip(written.items(), results, strict=True):
+            if not isinstance(result, CameraSummary):  # the worker crashed twice on it
+                result = CameraSummary(serial, path, len(recording.depth.images), depth_fill_rate(recording),
+                                       note=f"summary failed: {result!r}")
+            summaries[serial] = result
+        return summaries
+
+    def _store(self, serial: str, recording: Recording, folder: Path,
+               booth: BoothConfig) -> tuple[CameraSummary, tuple[Recording, Path]]:
+        """Write one camera's burst durably and summarise it (``FACES`` summaries come later, from
+        :meth:`_extract`); the summary and the burst as stored with its file. Raises
+        CameraDeviceError if the write fails, CaptureStorageError if it ran out of space."""
         path = folder / f"{serial}.bag"
         if recording.serial != serial:
             raise CameraDeviceError(serial, f"the burst was recorded by camera {recording.serial}")
@@ -472,8 +502,10 @@ class CaptureManager:
             if out_of_space(error):
                 raise self._storage_error(f"camera {serial}: writing {path} failed: {error}") from error
             raise CameraDeviceError(serial, f"writing {path.name} failed: {error}") from error
-        return _advisory_summary(recording, path, self._summary, self._params, booth.cube_edge_m,
-                                 booth.depth_scale.get(serial, 1.0))
+        level = SummaryLevel.NONE if self._summary == SummaryLevel.FACES else self._summary
+        summary = _advisory_summary(recording, path, level, self._params, booth.cube_edge_m,
+                                    booth.depth_scale.get(serial, 1.0))
+        return summary, (recording, path)
 
 
 def _moved(summary: CameraSummary, folder: Path) -> CameraSummary:

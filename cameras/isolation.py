@@ -101,3 +101,33 @@ def map_isolated(
         raise
     discard()
     return [results[i] for i in range(len(tasks))]
+
+
+class IsolatedPool:
+    """Spawned worker processes kept for many calls; a task whose worker crashed is retried once, alone."""
+
+    def __init__(self, workers: int) -> None:
+        self._workers = max(1, workers)
+        self._pool: ProcessPoolExecutor | None = None
+
+    def run(self, function: Callable[..., Any], tasks: Sequence[tuple[Any, ...]]) -> Iterator[tuple[int, Any]]:
+        """Yield ``(task index, result or exception)`` as each task finishes (``cameras.isolation.run_isolated``)."""
+        yield from run_isolated(self._executor, self.shutdown, function, tasks, self._workers)
+
+    def map(self, function: Callable[..., Any], tasks: Sequence[tuple[Any, ...]]) -> list[Any]:
+        """Every task's result or exception, in task order (see :meth:`run`)."""
+        results = dict(self.run(function, tasks))
+        return [results[index] for index in range(len(tasks))]
+
+    def _executor(self) -> ProcessPoolExecutor:
+        if self._pool is None:
+            for name, value in SINGLE_THREAD_ENV.items():
+                os.environ.setdefault(name, value)
+            context = multiprocessing.get_context("spawn")  # never fork a process that may hold librealsense
+            self._pool = ProcessPoolExecutor(max_workers=self._workers, mp_context=context)
+        return self._pool
+
+    def shutdown(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=True, cancel_futures=True)
+            self._pool = None

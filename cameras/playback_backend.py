@@ -11,17 +11,14 @@ cameras vanish mid-burst, time out or be missing; corrupt or truncated files fai
 
 from __future__ import annotations
 
-import multiprocessing
 import re
 import time
 from collections.abc import Callable, Iterator, Sequence
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
-from typing import Any
 
 from cameras.errors import CameraDeviceError, CameraError, CameraUnavailableError, RecordingError
 from cameras.interface import Fault, SimulatedBooth, StreamProfile
-from cameras.isolation import run_isolated
+from cameras.isolation import IsolatedPool
 from cameras.playback import device_info, load_playback_device, read_recording, rs_module
 from cameras.recording import DeviceInfo, Recording
 from cameras.recording_set import open_recording_set
@@ -37,29 +34,6 @@ def _device_of(path: Path) -> DeviceInfo:
     rs = rs_module()
     device, _ = load_playback_device(rs, path)
     return device_info(rs, device)
-
-
-class IsolatedPool:
-    """Spawned worker processes kept for many calls; a task whose worker crashed is retried once, alone."""
-
-    def __init__(self, workers: int) -> None:
-        self._workers = max(1, workers)
-        self._pool: ProcessPoolExecutor | None = None
-
-    def run(self, function: Callable[..., Any], tasks: Sequence[tuple[Any, ...]]) -> Iterator[tuple[int, Any]]:
-        """Yield ``(task index, result or exception)`` as each task finishes (``cameras.isolation.run_isolated``)."""
-        yield from run_isolated(self._executor, self.shutdown, function, tasks, self._workers)
-
-    def _executor(self) -> ProcessPoolExecutor:
-        if self._pool is None:
-            context = multiprocessing.get_context("spawn")  # never fork a process that may hold librealsense
-            self._pool = ProcessPoolExecutor(max_workers=self._workers, mp_context=context)
-        return self._pool
-
-    def shutdown(self) -> None:
-        if self._pool is not None:
-            self._pool.shutdown(wait=True, cancel_futures=True)
-            self._pool = None
 
 
 def captures_by_height(position_names: Sequence[str]) -> dict[int, tuple[str, ...]]:

@@ -54,6 +54,7 @@ from cameras.capture import (
 )
 from cameras.errors import CameraError, CaptureError
 from cameras.interface import Burst, CameraBackend, CameraHealth, CameraResult, register_backend
+from cameras.isolation import IsolatedPool
 from cameras.playback_backend import captures_by_height
 from cameras.recording import DeviceInfo
 from cameras.recording_set import GROUND_TRUTH_FILE, open_recording_set
@@ -349,16 +350,18 @@ class CaptureDesk:
     Every capture that starts emits a ``capture`` event ``running`` and exactly one end event with
     the same ``capture_id``: ``done`` (recorded in the same transaction as the position) or
     ``failed`` with the error; one a crash cut off is ended by :meth:`recover` at start-up.
-    ``min_free_bytes`` is the free space a capture must leave on the data folder's disk.
+    ``min_free_bytes`` is the free space a capture must leave on the data folder's disk;
+    ``extractor`` the worker processes that extract each capture's cube (kept for the calibration).
     """
 
     def __init__(self, store: Store, backend: PreviewTap, sessions_dir: Path, feature_params: FeatureParams,
-                 min_free_bytes: int = 0) -> None:
+                 min_free_bytes: int = 0, extractor: IsolatedPool | None = None) -> None:
         self.store = store
         self.backend = backend
         self.sessions_dir = Path(sessions_dir)
         self.feature_params = feature_params
         self.min_free_bytes = min_free_bytes
+        self.extractor = extractor
         self._gate = CameraGate()
         # the rendered preview of each camera's latest frame, in memory only: segmenting and fitting
         # the cube again for every refresh of an unchanged frame is what slowed the page's first load
@@ -420,7 +423,7 @@ class CaptureDesk:
 
     def _capture(self, folder: Path, height: int) -> PositionCapture:
         manager = CaptureManager(self.backend, folder, summary=SummaryLevel.FACES, feature_params=self.feature_params,
-                                 min_free_bytes=self.min_free_bytes)
+                                 min_free_bytes=self.min_free_bytes, extractor=self.extractor)
         try:
             return manager.capture(height)
         except CaptureError as error:
@@ -531,6 +534,8 @@ class ServiceContext:
     def close(self) -> None:
         self.worker.close(wait=False)
         self.backend.close()
+        if self.desk.extractor is not None:
+            self.desk.extractor.shutdown()
         self.store.close()
 
 
@@ -563,7 +568,8 @@ def build_context(settings: Settings, backend: CameraBackend | None = None) -> S
                     {JobKind.CALIBRATE: CalibrateHandler(), JobKind.NIGHTLY: NightlyHandler()})
     tap = PreviewTap(backend if backend is not None else open_backend(settings))
     params = booth_feature_params(tap.booth)
-    desk = CaptureDesk(store, tap, settings.sessions_dir, params, settings.min_free_bytes)
+    desk = CaptureDesk(store, tap, settings.sessions_dir, params, settings.min_free_bytes,
+                       IsolatedPool(settings.workers))
     schedule = parse_cron(settings.nightly_cron) if settings.nightly_cron else None
     secret = settings.admin_token.get_secret_value().strip() if settings.admin_token else ""
     return ServiceContext(settings, store, publisher, worker, desk, tap, schedule,

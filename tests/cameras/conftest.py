@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from cameras.playback_backend import IsolatedPool
+from cameras.isolation import IsolatedPool
 from tests.cameras.test_backend_contract import write_scenario
 
 

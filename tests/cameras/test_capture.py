@@ -28,8 +28,10 @@ from cameras.errors import (
     FrameTimeoutError,
 )
 from cameras.interface import CameraBackend, Fault, FaultKind
+from cameras.isolation import IsolatedPool
+from cameras.observation_cache import cache_path
 from cameras.playback import read_recording
-from cameras.playback_backend import IsolatedPool, PlaybackBackend
+from cameras.playback_backend import PlaybackBackend
 from cameras.recording import Recording
 from cameras.recording_set import open_recording_set
 from cameras.virtual_backend import VirtualBackend
@@ -113,14 +115,19 @@ def test_a_capture_is_a_recording_set_that_plays_back_the_same_arrays(tmp_path: 
     assert temp_files(session) == []
 
 
-def test_the_summary_reports_frames_fill_rate_and_three_faces(tmp_path: Path, scenario: Path) -> None:
-    result = CaptureManager(virtual(scenario), tmp_path / "s", frames=FRAMES, summary=SummaryLevel.FACES).capture(1)
+def test_the_summary_reports_frames_fill_rate_and_three_faces(
+    tmp_path: Path, scenario: Path, read_pool: IsolatedPool
+) -> None:
+    manager = CaptureManager(virtual(scenario), tmp_path / "s", frames=FRAMES, summary=SummaryLevel.FACES,
+                             extractor=read_pool)  # in worker processes, as the service extracts
+    result = manager.capture(1)
 
     assert [c.serial for c in result.cameras] == list(load_booth_config(tmp_path / "s" / BOOTH_FILE).serials)
     for camera in result.cameras:
         assert camera.frames_kept == FRAMES and 0.5 < camera.depth_fill_rate <= 1.0
         assert camera.cube_seen and camera.three_faces, camera.note
         assert camera.error is None and camera.path is not None and camera.path.is_file()
+        assert cache_path(camera.path).is_file()  # the extraction, kept for the calibration
 
     quick = CaptureManager(virtual(scenario), tmp_path / "q", frames=1, summary=SummaryLevel.SEGMENTATION).capture(1)
     assert all(c.cube_seen and c.three_faces is None for c in quick.cameras)

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from cameras.playback_backend import IsolatedPool
+from cameras.isolation import IsolatedPool
 from tests.service.test_api import quick_recordings
 
 

@@ -11,7 +11,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from cameras.interface import Fault, FaultKind
-from cameras.playback_backend import IsolatedPool, PlaybackBackend
+from cameras.isolation import IsolatedPool
+from cameras.playback_backend import PlaybackBackend
 from tests.reliability.test_disk_full import Service, running_service
 
 VANISHING = "213622070203"  # row 2, column 3

@@ -30,7 +30,8 @@ import pytest
 
 import cameras.capture
 from cameras.interface import Burst, CameraBackend, StreamProfile
-from cameras.playback_backend import IsolatedPool, PlaybackBackend
+from cameras.isolation import IsolatedPool
+from cameras.playback_backend import PlaybackBackend
 from cameras.recording import Recording
 from service.app import ServiceContext, create_app
 from service.auth import create_token

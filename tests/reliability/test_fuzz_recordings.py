@@ -24,8 +24,7 @@ from cameras import playback
 from cameras.bag_writer import write_bag
 from cameras.db3_writer import write_db3
 from cameras.errors import RecordingError
-from cameras.isolation import WorkerCrashedError, map_isolated
-from cameras.playback_backend import IsolatedPool
+from cameras.isolation import IsolatedPool, WorkerCrashedError, map_isolated
 from cameras.recording import Recording
 from tests.conftest import make_recording
 from tests.reliability.fuzzing import (
