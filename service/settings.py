@@ -135,6 +135,8 @@ def load_settings(**overrides: Any) -> Settings:
     """
     file = os.environ.get(SETTINGS_FILE_ENV)
     named = f" (settings file {file}, or the environment)" if file else ""
+    if file and not Path(file).is_file():  # a typo in the path must not silently mean "defaults"
+        raise SettingsError(f"{SETTINGS_FILE_ENV}={file}: no such settings file")
     try:
         return Settings(**{key: value for key, value in overrides.items() if value is not None})
     except ValidationError as error:

@@ -198,6 +198,10 @@ def test_settings_come_from_the_file_then_the_environment_then_the_command_line(
     file.write_text("colour = 'green'\n", encoding="utf-8")
     with pytest.raises(SettingsError, match="colour"):
         load_settings()
+    for missing in (tmp_path / "servce.toml", tmp_path):
+        monkeypatch.setenv("BOOTH_SETTINGS_FILE", str(missing))
+        with pytest.raises(SettingsError, match=f"BOOTH_SETTINGS_FILE={missing}: no such settings file"):
+            load_settings()
 
 
 def test_the_service_refuses_to_start_without_any_token_outside_demo(tmp_path: Path) -> None:
