@@ -18,7 +18,7 @@ MAX_DEPTH_SCALE_FACTOR = 2.0
 
 
 class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)  # TOML allows nan and inf
 
 
 class _CubeModel(_Strict):
@@ -82,8 +82,11 @@ class BoothConfig:
         raise BoothConfigError(f"camera {serial} is not in booth.toml")
 
 
+UNION_MEMBERS = frozenset({"int", "float", "str", "bool", "list[float]"})  # pydantic names the union member tried
+
+
 def _field_path(error: dict[str, Any]) -> str:
-    return ".".join(str(part) for part in error["loc"]) or "booth.toml"
+    return ".".join(str(part) for part in error["loc"] if part not in UNION_MEMBERS) or "booth.toml"
 
 
 def parse_booth_config(data: dict[str, Any], source: str = BOOTH_FILE) -> BoothConfig:

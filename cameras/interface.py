@@ -226,7 +226,7 @@ class CaptureSettings:
 
 
 class _CaptureModel(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True, strict=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, strict=True, allow_inf_nan=False)
 
     frames: int = Field(4, ge=1, le=MAX_BURST_FRAMES)
     group_size: int = Field(1, ge=1, le=MAX_GROUP_SIZE)

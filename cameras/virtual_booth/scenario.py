@@ -157,7 +157,7 @@ class Scenario:
 
 
 class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)  # TOML allows nan and inf
 
 
 class _DepthModel(_Strict):

@@ -8,6 +8,7 @@ import pytest
 
 from cameras.booth_config import BoothConfig, booth_config_to_toml, load_booth_config
 from cameras.errors import BoothConfigError
+from cameras.interface import capture_settings
 
 ROWS = (("213622070101", "213622070102"), ("213622070201", "213622070202"))
 
@@ -48,6 +49,8 @@ def test_reference_defaults_to_first_camera_of_first_row(tmp_path: Path) -> None
         ('[[rows]]\ncameras = ["a"]\n[depth_scale]\n"b" = 1.0\n', "camera b, which is not in any row"),
         ("reference = 'a'\n", "rows"),
         ("[[rows]\n", "not valid TOML"),
+        ('[[rows]]\ncameras = ["a"]\n[segmentation]\nhue_min = nan\n', "segmentation.hue_min: Input should be"),
+        ('[[rows]]\ncameras = ["a"]\n[depth_scale]\n"a" = inf\n', "depth_scale.a: Input should be a finite"),
     ],
 )
 def test_invalid_booth_file_names_the_key(tmp_path: Path, text: str, named: str) -> None:
@@ -59,3 +62,11 @@ def test_invalid_booth_file_names_the_key(tmp_path: Path, text: str, named: str)
 def test_missing_booth_file(tmp_path: Path) -> None:
     with pytest.raises(BoothConfigError, match="not found"):
         load_booth_config(tmp_path / "booth.toml")
+
+
+def test_a_capture_setting_that_is_not_finite_is_named(tmp_path: Path) -> None:
+    with pytest.raises(BoothConfigError, match=r"capture\.frame_timeout_s: Input should be a finite number"):
+        load_booth_config(_write(tmp_path, '[[rows]]\ncameras = ["a"]\n[capture]\nframe_timeout_s = inf\n'))
+    booth = BoothConfig(rows=(("a",),), reference="a", capture={"frame_timeout_s": float("nan")})  # built in code
+    with pytest.raises(BoothConfigError, match=r"capture\.frame_timeout_s: Input should be a finite number"):
+        capture_settings(booth)

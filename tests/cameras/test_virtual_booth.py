@@ -91,6 +91,12 @@ def test_invalid_field_is_named(tmp_path: Path) -> None:
         load_scenario(path)
 
 
+def test_a_number_that_is_not_finite_is_named(tmp_path: Path) -> None:
+    path = _write(tmp_path, "nan.toml", 'base = "quick"\n[depth]\nhfov_deg = nan\n')
+    with pytest.raises(ScenarioError, match=r"field 'depth\.hfov_deg': .*finite"):
+        load_scenario(path)
+
+
 def test_unknown_field_is_named(tmp_path: Path) -> None:
     path = _write(tmp_path, "typo.toml", 'base = "standard"\n[noise]\nhole_fractoin = 0.1\n')
     with pytest.raises(ScenarioError, match=r"field 'noise\.hole_fractoin': unknown field"):
