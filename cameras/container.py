@@ -6,6 +6,7 @@ reader needs the counts to prove a playback delivered every frame.
 
 from __future__ import annotations
 
+import contextlib
 import re
 import sqlite3
 import struct
@@ -52,7 +53,9 @@ def _read_bag(path: Path) -> tuple[int | None, dict[str, int]]:
 
 def _read_db3(path: Path) -> tuple[int | None, dict[str, int]]:
     try:
-        with sqlite3.connect(f"file:{path}?mode=ro", uri=True) as database:
+        # as_uri() percent-encodes the name: a "?" or "#" in it must not end the path part of the URI
+        uri = f"{Path(path).resolve().as_uri()}?mode=ro"
+        with contextlib.closing(sqlite3.connect(uri, uri=True)) as database:
             rows = database.execute(
                 "SELECT t.name, COUNT(m.id) FROM topics t LEFT JOIN messages m ON m.topic_id = t.id GROUP BY t.name"
             ).fetchall()

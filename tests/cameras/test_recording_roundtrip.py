@@ -108,3 +108,18 @@ def test_real_d435_recording_is_read_as_its_readme_describes(real_d435_bag: Path
     valid = recording.depth.images[0] > 0
     assert 0.9 < valid.mean() < 0.96
     assert np.median(recording.depth.images[0][valid]) * recording.depth_scale == pytest.approx(1.48, abs=0.05)
+
+
+@pytest.mark.parametrize("fmt", sorted(WRITERS))
+def test_a_recording_in_a_folder_named_with_uri_characters_is_read(
+    tmp_path: Path, rng: np.random.Generator, fmt: str
+) -> None:
+    recording = make_recording(rng, frames=2)
+    folder = tmp_path / "booth #2 ?50% copy"
+    folder.mkdir()
+    path = folder / f"{recording.serial}.{fmt}"
+    WRITERS[fmt](path, recording)
+
+    played = read_recording(path)
+
+    assert played.serial == recording.serial and len(played.depth.images) == 2
