@@ -588,9 +588,10 @@ def check_credentials(context: ServiceContext) -> None:
 
 def recover(context: ServiceContext) -> None:
     """Start-up: jobs, captures and nights a crash left running are failed with the reason (and what an
-    interrupted capture wrote is removed); old events pruned."""
+    interrupted capture or publish wrote is removed); old events pruned."""
     context.worker.recover()
     context.desk.recover()
+    context.publisher.sweep_temp_files()
     context.store.fail_running_nights("interrupted: the service stopped during this nightly run")
     context.store.prune_events()
 

@@ -234,6 +234,14 @@ class Publisher:
             raise
         return record
 
+    def sweep_temp_files(self) -> list[Path]:
+        """Start-up: remove the hidden temp files publishes cut off by a crash left (a temp file is
+        never referenced: only renamed files are); returns them."""
+        stray = sorted(self.versions_dir.glob(".*")) if self.versions_dir.is_dir() else []
+        for path in stray:
+            path.unlink(missing_ok=True)
+        return stray
+
     def _write_files(self, document: ExtrinsicsDocument, version: int, report: dict[str, Any] | None, origin: str,
                      verdict: GateVerdict, job_id: int | None, session_id: int | None,
                      written: list[Path]) -> VersionRecord:

@@ -470,6 +470,7 @@ def check_after_recovery(context: ServiceContext, data: Path, ledger: Ledger) ->
         for (session_id, name), files in ledger.positions.items():
             if session_id == session.id:
                 assert name in recorded and recordings[name] == files, f"session {session_id} {name} was lost"
+    assert _hidden(data / "versions") == [], f"recovery left {_hidden(data / 'versions')} in versions/"
     versions = {record.version: record.sha256 for record in store.versions()}
     assert all(versions.get(v) == sha for v, sha in ledger.versions.items()), "a stored version changed"
     for version in versions:

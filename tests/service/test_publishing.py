@@ -91,6 +91,21 @@ def test_a_failed_write_leaves_the_previous_version_current_and_nothing_half_wri
     assert Publisher(store, versions).current().document.version == 1
 
 
+def test_start_up_removes_the_temp_files_a_killed_publish_left_and_keeps_every_version(
+    store: Store, tmp_path: Path, rng: np.random.Generator
+) -> None:
+    versions = tmp_path / "versions"
+    publisher = Publisher(store, versions)
+    publisher.publish(make_document(rng), origin="calibrate", verdict=PASSED, make_current=True, reason="first")
+    stray = versions / ".extrinsics-v000002.json.k3j2x9"  # what write_text_atomically's temp file looks like
+    stray.write_text("{")
+
+    assert publisher.sweep_temp_files() == [stray]
+
+    assert sorted(p.name for p in versions.iterdir()) == ["extrinsics-v000001.json"]
+    assert publisher.current().document.version == 1
+
+
 def test_a_vetoed_commit_rolls_back_the_version_and_removes_its_files(
     store: Store, tmp_path: Path, rng: np.random.Generator
 ) -> None:
