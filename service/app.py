@@ -72,6 +72,7 @@ from service.publishing import GateMargins, Publisher, PublishError
 from service.settings import Settings, SettingsError
 from service.store import (
     ConflictError,
+    IdempotentRequest,
     NotFoundError,
     ServiceError,
     SessionRecord,
@@ -377,8 +378,9 @@ class CaptureDesk:
         self.store.add_event("session", {"session_id": session.id, "kind": kind})
         return session
 
-    def capture(self, session_id: int, height: int) -> dict[str, Any]:
-        """Capture height ``height`` on every camera into the session; the per-camera summary."""
+    def capture(self, session_id: int, height: int, request: IdempotentRequest | None = None) -> dict[str, Any]:
+        """Capture height ``height`` on every camera into the session; the per-camera summary.
+        ``request``: the Idempotency-Key request it answers, recorded with the position."""
         session = self.store.session(session_id)
         folder = self.sessions_dir / session.folder
         with self._gate.capture(f"a capture of height {height} for session {session_id}"):
@@ -391,14 +393,15 @@ class CaptureDesk:
                     raise self._database_full(height, error, "nothing was captured") from error
                 raise
             try:
-                return self._record(session_id, folder, height, capture_id)
+                return self._record(session_id, folder, height, capture_id, request)
             except Exception as error:
                 with contextlib.suppress(sqlite3.Error):  # a full database: start-up recovery ends it instead
                     self.store.add_event("capture", {"session_id": session_id, "height": height, "status": "failed",
                                                      "capture_id": capture_id, "error": str(error)})
                 raise
 
-    def _record(self, session_id: int, folder: Path, height: int, capture_id: str) -> dict[str, Any]:
+    def _record(self, session_id: int, folder: Path, height: int, capture_id: str,
+                request: IdempotentRequest | None) -> dict[str, Any]:
         result = self._capture(folder, height)
         cameras = [summary_dict(summary, folder) for summary in result.cameras]
         if not result.written:
@@ -406,16 +409,17 @@ class CaptureDesk:
             raise CaptureFailedError(f"capture of height {height}: no camera delivered frames ({errors})")
         done = {"session_id": session_id, "position": result.position, "height": height, "status": "done",
                 "capture_id": capture_id, "written": len(result.written), "failed": list(result.failed)}
+        body = {"position": result.position, "height": height, "source": result.source,
+                "elapsed_s": result.elapsed_s, "cameras": cameras}
         try:
-            position = self.store.add_position(session_id, result.position, height,
-                                               int(result.position.rsplit("-c", 1)[1]), cameras, event=done)
+            self.store.add_position(session_id, result.position, height, int(result.position.rsplit("-c", 1)[1]),
+                                    cameras, event=done, response=(request, body) if request is not None else None)
         except Exception as error:
             discard_position(folder / result.position)  # files the store does not know are no capture
             if isinstance(error, sqlite3.Error) and error.sqlite_errorcode == sqlite3.SQLITE_FULL:
                 raise self._database_full(height, error, "the capture's files were removed") from error
             raise
-        return {"position": position.name, "height": height, "source": result.source,
-                "elapsed_s": result.elapsed_s, "cameras": cameras}
+        return body
 
     def _database_full(self, height: int, error: sqlite3.Error, outcome: str) -> CaptureStorageError:
         return CaptureStorageError(f"capture of height {height}: the database {self.store.path} is full ({error}); "
@@ -467,15 +471,13 @@ class CaptureDesk:
         """``capture`` honouring an Idempotency-Key: a repeat returns the first response."""
         if not key:
             return self.capture(session_id, height)
-        scope, digest = f"capture:{session_id}", _request_hash({"height": height})
-        saved = self.store.idempotent_response(scope, key)
+        request = IdempotentRequest(f"capture:{session_id}", key, _request_hash({"height": height}))
+        saved = self.store.idempotent_response(request.scope, key)
         if saved is not None:
-            if saved.request_hash != digest:
+            if saved.request_hash != request.request_hash:
                 raise IdempotencyMismatchError(f"Idempotency-Key {key!r} was used for a different request")
             return saved.body
-        body = self.capture(session_id, height)
-        self.store.save_idempotent_response(scope, key, digest, HTTPStatus.CREATED, body)
-        return body
+        return self.capture(session_id, height, request)
 
     def preview(self, serial: str) -> Preview:
         """The camera's preview: a fresh frame on the live booth (the last one while the cameras are

@@ -17,6 +17,7 @@ from contextlib import contextmanager
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from enum import StrEnum
+from http import HTTPStatus
 from pathlib import Path
 from typing import Any
 
@@ -255,6 +256,15 @@ class IdempotentResponse:
 
 
 @dataclass(frozen=True, slots=True)
+class IdempotentRequest:
+    """A request made under an Idempotency-Key: where the key applies, the key, the request's hash."""
+
+    scope: str
+    key: str
+    request_hash: str
+
+
+@dataclass(frozen=True, slots=True)
 class NightlyRunRecord:
     slot: str
     status: str
@@ -410,9 +420,12 @@ class Store:
         return int(row[0]) + 1
 
     def add_position(self, session_id: int, name: str, height: int, capture: int,
-                     cameras: list[dict[str, Any]], event: dict[str, Any] | None = None) -> PositionRecord:
+                     cameras: list[dict[str, Any]], event: dict[str, Any] | None = None,
+                     response: tuple[IdempotentRequest, dict[str, Any]] | None = None) -> PositionRecord:
         """Record a captured position and its per-camera summaries (each with ``serial`` and ``ok``),
-        and with ``event`` the ``capture`` event that says so, in the same transaction."""
+        with ``event`` the ``capture`` event that says so and with ``response`` the answer a repeat
+        of its Idempotency-Key request gets (201), all in the same transaction: a crash can never
+        leave a recorded capture whose key would capture again."""
         with self.transaction() as connection:
             cursor = connection.execute(
                 "INSERT INTO positions (session_id, name, height, capture, created_at) VALUES (?, ?, ?, ?, ?)",
@@ -425,6 +438,9 @@ class Store:
             )
             if event is not None:
                 self.add_event("capture", event, connection)
+            if response is not None:
+                request, body = response
+                self.save_idempotent_response(request, HTTPStatus.CREATED, body, connection)
         return self.positions(session_id, name)[0]
 
     def positions(self, session_id: int, name: str | None = None) -> list[PositionRecord]:
@@ -627,12 +643,12 @@ class Store:
         row = self._one("SELECT * FROM idempotency WHERE scope = ? AND key = ?", scope, key)
         return None if row is None else IdempotentResponse(row["request_hash"], row["status"], json.loads(row["body"]))
 
-    def save_idempotent_response(self, scope: str, key: str, request_hash: str, status: int,
-                                 body: dict[str, Any]) -> None:
-        self.connection().execute(
+    def save_idempotent_response(self, request: IdempotentRequest, status: int, body: dict[str, Any],
+                                 connection: sqlite3.Connection | None = None) -> None:
+        (connection or self.connection()).execute(
             "INSERT OR IGNORE INTO idempotency (scope, key, request_hash, status, body, created_at) "
             "VALUES (?, ?, ?, ?, ?, ?)",
-            (scope, key, request_hash, status, json.dumps(body), utc_now()),
+            (request.scope, request.key, request.request_hash, status, json.dumps(body), utc_now()),
         )
 
     # -- nightly runs ------------------------------------------------------------------------

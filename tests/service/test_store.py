@@ -12,6 +12,7 @@ import pytest
 from service.store import (
     MIGRATIONS,
     ConflictError,
+    IdempotentRequest,
     JobStatus,
     NotFoundError,
     Role,
@@ -146,11 +147,27 @@ def test_positions_and_captures_round_trip_and_capture_numbers_count_per_height(
     assert len(store.positions(session.id)) == 1  # the failed insert left nothing behind
 
 
-def test_idempotency_records_and_nightly_claims(store: Store) -> None:
-    store.save_idempotent_response("capture:1", "key", "hash", 201, {"position": "h01-c1"})
-    store.save_idempotent_response("capture:1", "key", "other", 201, {"position": "h01-c2"})  # first one wins
 
-    saved = store.idempotent_response("capture:1", "key")
+def test_a_position_and_the_response_to_its_idempotency_key_are_recorded_together(store: Store) -> None:
+    session = store.create_session("full", "keys")
+    request = IdempotentRequest(f"capture:{session.id}", "k-1", "hash")
+    store.add_position(session.id, "h01-c1", 1, 1, [{"serial": "a", "ok": True}],
+                       response=(request, {"position": "h01-c1"}))
+    assert store.idempotent_response(request.scope, "k-1").body == {"position": "h01-c1"}
+
+    unwritable = {"position": "h02-c1", "elapsed_s": object()}  # the response cannot be stored...
+    with pytest.raises(TypeError):
+        store.add_position(session.id, "h02-c1", 2, 1, [], response=(IdempotentRequest(request.scope, "k-2", "h"),
+                                                                      unwritable))
+    assert [p.name for p in store.positions(session.id)] == ["h01-c1"]  # ...so neither is the position
+    assert store.idempotent_response(request.scope, "k-2") is None
+
+
+def test_idempotency_records_and_nightly_claims(store: Store) -> None:
+    store.save_idempotent_response(IdempotentRequest("capture:1", "key", "hash"), 201, {"position": "h01-c1"})
+    store.save_idempotent_response(IdempotentRequest("capture:1", "key", "other"), 201, {"position": "h01-c2"})
+
+    saved = store.idempotent_response("capture:1", "key")  # the first one wins
     assert saved is not None and saved.body == {"position": "h01-c1"} and saved.request_hash == "hash"
     assert store.idempotent_response("capture:2", "key") is None
 
