@@ -32,6 +32,7 @@ FORMULA = "depth_true = depth_recorded * booth_toml_factor * scale * (1 + sum c_
 DEFAULT_FIELD_ORDER = 2  # highest cosine order: a bowl or saddle across the image, nothing finer
 SMALL_ROTATION_RAD = 1e-12  # below this exp(w) = I + [w]x to double precision
 REFIT_ITERATIONS = 2  # Gauss-Newton steps of the per-observation cube refit: it starts within ~1 mm, 0.1 deg
+POSE_ENTRIES = 6  # a refit step's unknowns: rotation vector (rad), then the centre's shift (m)
 # cos(i pi u) over [0, 1] has mean square 1 for i = 0 and 1/2 otherwise, and distinct terms are
 # orthogonal, so the field's RMS over the image follows from its coefficients alone.
 _MEAN_SQUARE_ZERO, _MEAN_SQUARE_HIGHER = 1.0, 0.5
@@ -58,7 +59,8 @@ def field_basis(uv: np.ndarray, order: int = DEFAULT_FIELD_ORDER) -> np.ndarray:
         raise CalibrationError(f"field_basis: pixels must have shape (N, 2), got {uv.shape}")
     cos_u = np.cos(np.pi * np.arange(order + 1)[None, :] * uv[:, :1])
     cos_v = np.cos(np.pi * np.arange(order + 1)[None, :] * uv[:, 1:])
-    return np.column_stack([cos_u[:, i] * cos_v[:, j] for i, j in field_terms(order)])
+    # Every (i, j) row-major, then without the constant term (0, 0): the order of field_terms.
+    return (cos_u[:, :, None] * cos_v[:, None, :]).reshape(len(uv), -1)[:, 1:]
 
 
 def field_rms(coeffs: np.ndarray, order: int = DEFAULT_FIELD_ORDER) -> float:
@@ -157,23 +159,46 @@ def exp_so3(rotvecs: np.ndarray) -> np.ndarray:
     return rotations
 
 
+def _face_moments(points: np.ndarray) -> tuple[int, np.ndarray, np.ndarray]:
+    """Count, centroid (3,) metres and scatter (3, 3) ``sum (p - centroid)(p - centroid)^T``, m^2,
+    of a face's points (N, 3)."""
+    centroid = points.sum(axis=0) / max(len(points), 1)
+    spread = points - centroid
+    return len(points), centroid, spread.T @ spread
+
+
 def refit_cube_pose(camera_from_cube: np.ndarray, face_points: Sequence[np.ndarray], edge_m: float) -> np.ndarray:
     """Refit one cube pose (4, 4) to its face points (Gauss-Newton, point-to-plane, linear loss).
 
     ``face_points`` are the points (N_k, 3), metres, camera frame, of the pose's +x, +y, +z faces
     (its labelling); the edge is known. Starts from ``camera_from_cube``, which must be close.
     """
+    return _refit(camera_from_cube, [_face_moments(points) for points in face_points], edge_m)
+
+
+def _refit(
+    camera_from_cube: np.ndarray, moments: Sequence[tuple[int, np.ndarray, np.ndarray]], edge_m: float
+) -> np.ndarray:
+    """:func:`refit_cube_pose` from the faces' :func:`_face_moments`."""
     rotation = camera_from_cube[:3, :3].copy()
     centre = camera_from_cube[:3, 3].copy()
-    points = np.concatenate(face_points)
-    faces = np.concatenate([np.full(len(p), k) for k, p in enumerate(face_points)])
+    counts = np.array([count for count, _, _ in moments], dtype=np.float64)
+    centroids = np.array([centroid for _, centroid, _ in moments])
+    scatters = np.array([scatter for _, _, scatter in moments])
+    affine = np.zeros((len(moments), POSE_ENTRIES + 1, 3))
     for _ in range(REFIT_ITERATIONS):
-        normals = rotation[:, faces].T  # face k's outward normal is column k
-        offsets = points - centre
-        residuals = np.einsum("ni,ni->n", normals, offsets) - edge_m / 2
+        normals = rotation.T  # face k's outward normal is column k
+        offsets = centroids - centre
+        # A point's row [d r / d w, d r / d c, r] is affine in its offset e from its face's centroid,
+        # A e + mean, so a face's rows add up to A scatter A^T + count mean mean^T: no pass over points.
         # Left perturbation R <- exp(w) R turns each normal by w x n; moving the centre shifts each plane by -n.
-        jacobian = np.column_stack([np.cross(normals, offsets), -normals])
-        step = -np.linalg.solve(jacobian.T @ jacobian, jacobian.T @ residuals)
+        affine[:, :3] = _skew(normals)
+        affine[:, POSE_ENTRIES] = normals
+        means = np.column_stack(
+            [np.cross(normals, offsets), -normals, np.einsum("ki,ki->k", normals, offsets) - edge_m / 2]
+        )
+        gram = (affine @ scatters @ affine.transpose(0, 2, 1)).sum(axis=0) + means.T @ (counts[:, None] * means)
+        step = -np.linalg.solve(gram[:POSE_ENTRIES, :POSE_ENTRIES], gram[:POSE_ENTRIES, POSE_ENTRIES])
         rotation = exp_so3(step[None, :3])[0] @ rotation
         centre = centre + step[3:]
     return make_transform(rotation, centre)
@@ -198,19 +223,23 @@ def correct_observations(
             result.append(observation)
             continue
         points = tuple(correction.apply(f.points, intrinsics.get(observation.serial)) for f in observation.faces)
-        pose = refit_cube_pose(observation.camera_from_cube, points, observation.edge_m)
-        result.append(_with_faces(observation, points, pose))
+        moments = [_face_moments(face_points) for face_points in points]
+        pose = _refit(observation.camera_from_cube, moments, observation.edge_m)
+        result.append(_with_faces(observation, points, moments, pose))
     return result
 
 
 def _with_faces(
-    observation: CubeObservation, points: tuple[np.ndarray, ...], camera_from_cube: np.ndarray
+    observation: CubeObservation,
+    points: tuple[np.ndarray, ...],
+    moments: Sequence[tuple[int, np.ndarray, np.ndarray]],
+    camera_from_cube: np.ndarray,
 ) -> CubeObservation:
     planes = []
-    for face, face_points in zip(observation.faces, points, strict=True):
-        centroid = face_points.mean(axis=0)
-        normal = np.linalg.svd(face_points - centroid, full_matrices=False)[2][2]
-        normal = normal if normal @ face.normal > 0 else -normal
-        rms = float(np.sqrt(np.mean(((face_points - centroid) @ normal) ** 2)))
+    for face, face_points, (count, centroid, scatter) in zip(observation.faces, points, moments, strict=True):
+        # The plane's normal is the scatter's least direction; its variance there is the points' mean square offset.
+        variances, directions = np.linalg.eigh(scatter)
+        normal = directions[:, 0] if directions[:, 0] @ face.normal > 0 else -directions[:, 0]
+        rms = float(np.sqrt(max(variances[0], 0.0) / count))
         planes.append(FacePlane(normal=normal, centroid=centroid, points=face_points, rms_m=rms))
     return replace(observation, camera_from_cube=camera_from_cube, faces=(planes[0], planes[1], planes[2]))

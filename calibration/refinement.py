@@ -39,8 +39,10 @@ camera's field only where its held-out error improves.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field, replace
+from functools import lru_cache
+from itertools import pairwise
 
 import numpy as np
 from scipy.linalg import null_space
@@ -98,10 +100,29 @@ SMALL_ANGLE_RAD = 1e-8  # below this the series of the SO(3) left Jacobian is ex
 # block the data barely constrain, far below any information the data carry.
 GRAM_REGULARISATION = 1e-12
 SOLVER_TOLERANCE = 1e-9  # ftol / xtol / gtol: relative changes far below the noise (1e-10 only adds rejected steps)
-# The inner sparse solver (LSMR) must solve each Gauss-Newton step accurately: with its default
-# tolerance the steps are poor and the outer iterations run into the hundreds.
+# scipy's iterative inner solver (LSMR, the finite-difference check's) must solve each Gauss-Newton
+# step accurately: with its default tolerance the steps are poor and the outer iterations run into the hundreds.
 LSMR_TOLERANCE = 1e-10
-ROBUST_LOSSES = ("linear", "soft_l1", "huber", "cauchy", "arctan")  # what scipy's least_squares offers
+TRUST_REGION_ITERATIONS = 10  # root-finding steps for the Levenberg-Marquardt parameter of a bounded step
+TRUST_REGION_RTOL = 0.01  # a bounded step's length may miss the trust region's radius by this fraction
+EPS = np.finfo(np.float64).eps
+
+
+def _huber(z: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """scipy's huber loss: quadratic in the residual up to the scale, linear beyond."""
+    small = z <= 1
+    root = np.sqrt(np.maximum(z, 1.0))  # the quadratic branch never divides
+    return np.where(small, z, 2 * root - 1), np.where(small, 1.0, 1 / root), np.where(small, 0.0, -0.5 / root**3)
+
+
+# rho(z) and its first two derivatives of the squared scaled residual z: scipy's least_squares losses.
+LOSSES: dict[str, Callable[[np.ndarray], tuple[np.ndarray, np.ndarray, np.ndarray]]] = {
+    "linear": lambda z: (z, np.ones_like(z), np.zeros_like(z)),
+    "soft_l1": lambda z: (2 * (np.sqrt(1 + z) - 1), (1 + z) ** -0.5, -0.5 * (1 + z) ** -1.5),
+    "huber": _huber,
+    "cauchy": lambda z: (np.log1p(z), 1 / (1 + z), -1 / (1 + z) ** 2),
+    "arctan": lambda z: (np.arctan(z), 1 / (1 + z**2), -2 * z / (1 + z**2) ** 2),
+}
 
 
 @dataclass(frozen=True, slots=True)
@@ -151,8 +172,8 @@ class RefinementParams:
     seed: int = 0
 
     def __post_init__(self) -> None:
-        if self.robust_loss not in ROBUST_LOSSES:
-            raise CalibrationError(f"RefinementParams.robust_loss={self.robust_loss!r} is not one of {ROBUST_LOSSES}")
+        if self.robust_loss not in LOSSES:
+            raise CalibrationError(f"RefinementParams.robust_loss={self.robust_loss!r} is not one of {tuple(LOSSES)}")
         for name in ("field_prior_rms", "robust_scale_m", "point_sigma_m", "outlier_factor", "outlier_floor_m"):
             value = getattr(self, name)
             if not np.isfinite(value) or value <= 0:
@@ -180,6 +201,42 @@ class CameraState:
 
 
 @dataclass(frozen=True, slots=True, eq=False)
+class Runs:
+    """Runs of consecutive rows that meet the same parameter blocks: one camera, and one position
+    (face point rows) or one shared plane (plane point rows).
+
+    Run ``i`` holds rows ``bounds[i]:bounds[i + 1]`` (``bounds`` (R + 1,)) of camera ``camera[i]``
+    and position or plane ``other[i]`` (R,). Within a run every rotation, left Jacobian and
+    whitening block is the same, so each applies as one matrix product per run, not a gather per
+    row; :func:`build_problem` keeps each observation's points, and each camera's points of one
+    plane, together, so there are about as many runs as observations.
+    """
+
+    bounds: np.ndarray
+    camera: np.ndarray
+    other: np.ndarray
+
+    def slices(self) -> list[slice]:
+        """The rows of every run."""
+        return [slice(start, stop) for start, stop in pairwise(self.bounds.tolist())]
+
+    def __iter__(self) -> Iterator[tuple[slice, int, int]]:
+        """The rows, camera and position or plane of every run."""
+        return zip(self.slices(), self.camera.tolist(), self.other.tolist(), strict=True)
+
+    def spread(self, values: np.ndarray) -> np.ndarray:
+        """Per-run values (R, ...) repeated onto the runs' rows (N, ...)."""
+        return np.repeat(values, np.diff(self.bounds), axis=0)
+
+
+def find_runs(camera: np.ndarray, other: np.ndarray) -> Runs:
+    """The :class:`Runs` of rows with camera ``camera`` (N,) and position or plane ``other`` (N,)."""
+    change = (np.diff(camera) != 0) | (np.diff(other) != 0)
+    starts = np.flatnonzero(np.concatenate([[len(camera) > 0], change]))
+    return Runs(np.append(starts, len(camera)), camera[starts], other[starts])
+
+
+@dataclass(frozen=True, slots=True, eq=False)
 class Problem:
     """One least-squares problem, flattened for vectorised residuals.
 
@@ -197,7 +254,8 @@ class Problem:
     ``plane_offsets`` (S,) metres in the reference frame, ``plane_tangents`` (S, 3, 2) the fixed
     directions the normal turns about. Per plane point (M,): ``plane_points`` (M, 3) metres in its
     camera's frame, ``plane_camera`` / ``plane_index`` (M,) its camera and plane, ``plane_weights``
-    (M,) and ``plane_basis`` (M, K) the field's basis at its pixel.
+    (M,) and ``plane_basis`` (M, K) the field's basis at its pixel. ``point_runs`` and
+    ``plane_runs``: the point rows' and plane point rows' :class:`Runs`.
     """
 
     serials: tuple[str, ...]
@@ -227,6 +285,8 @@ class Problem:
     plane_index: np.ndarray
     plane_weights: np.ndarray
     plane_basis: np.ndarray
+    point_runs: Runs
+    plane_runs: Runs
 
     @property
     def point_camera(self) -> np.ndarray:
@@ -339,38 +399,59 @@ def unpack(problem: Problem, layout: Layout, x: np.ndarray) -> State:
 
 @dataclass(frozen=True, slots=True, eq=False)
 class _Terms:
-    """Per-point values shared by the residuals and the Jacobian."""
+    """Per-row values shared by the residuals and the Jacobian (face point or plane point rows)."""
 
     residuals: np.ndarray  # (N,) r, metres, corrected frame
-    factors: np.ndarray  # (N,) s * (1 + field)
+    scales: np.ndarray  # (N,) s
     gains: np.ndarray  # (N,) 1 + field
+    factors: np.ndarray  # (N,) s * (1 + field)
     rotated: np.ndarray  # (N, 3) R_c q
     normals: np.ndarray  # (N, 3) m = R_k n
     offsets: np.ndarray  # (N, 3) d = R_c q + t_c - t_k
 
 
+def _by_run(values: np.ndarray, runs: Runs, matrices: np.ndarray) -> np.ndarray:
+    """``values[rows] @ matrices[i]`` on the rows of every run ``i``: values (N, a), matrices (R, a, b)
+    or (R, a); (N, b) or (N,). One product per run instead of a per-row gather of the matrices."""
+    out = np.empty(values.shape[:1] + matrices.shape[2:])
+    for rows, matrix in zip(runs.slices(), matrices, strict=True):
+        np.matmul(values[rows], matrix, out=out[rows])
+    return out
+
+
+def _corrected_rotated(
+    points: np.ndarray, basis: np.ndarray, runs: Runs, state: State
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Scales ``s`` (N,), gains ``1 + field`` (N,), factors ``s * (1 + field)`` (N,) and ``R_c q``
+    (N, 3), metres, of points (N, 3) in their camera's frame with the field's basis (N, K) at their
+    pixels."""
+    cameras = runs.camera
+    scales = runs.spread(state.scales[cameras])
+    gains = 1.0 + _by_run(basis, runs, state.fields[cameras])
+    factors = scales * gains
+    rotated = _by_run(points, runs, state.camera_rotations[cameras].transpose(0, 2, 1)) * factors[:, None]
+    return scales, gains, factors, rotated
+
+
 def _terms(problem: Problem, state: State) -> _Terms:
-    cam, pos = problem.point_camera, problem.point_position
-    gains = 1.0 + np.einsum("nk,nk->n", problem.basis, state.fields[cam])
-    factors = state.scales[cam] * gains
-    rotated = np.einsum("nij,nj->ni", state.camera_rotations[cam], problem.points * factors[:, None])
-    offsets = rotated + state.camera_translations[cam] - state.cube_translations[pos]
-    normals = np.einsum("nij,nj->ni", state.cube_rotations[pos], problem.normals)
+    runs = problem.point_runs
+    scales, gains, factors, rotated = _corrected_rotated(problem.points, problem.basis, runs, state)
+    shift = state.camera_translations[runs.camera] - state.cube_translations[runs.other]
+    offsets = rotated + runs.spread(shift)
+    normals = _by_run(problem.normals, runs, state.cube_rotations[runs.other].transpose(0, 2, 1))
     residuals = np.einsum("ni,ni->n", normals, offsets) - problem.half_edges
-    return _Terms(residuals, factors, gains, rotated, normals, offsets)
+    return _Terms(residuals, scales, gains, factors, rotated, normals, offsets)
 
 
 def _plane_terms(problem: Problem, state: State) -> _Terms:
     """The same per plane point: ``offsets`` holds ``R_c q + t_c`` (the point, reference frame), and
     residuals are unweighted (metres, corrected frame)."""
-    cam = problem.plane_camera
-    gains = 1.0 + np.einsum("nk,nk->n", problem.plane_basis, state.fields[cam])
-    factors = state.scales[cam] * gains
-    rotated = np.einsum("nij,nj->ni", state.camera_rotations[cam], problem.plane_points * factors[:, None])
-    placed = rotated + state.camera_translations[cam]
-    normals = state.plane_normals[problem.plane_index]
-    residuals = np.einsum("ni,ni->n", normals, placed) - state.plane_offsets[problem.plane_index]
-    return _Terms(residuals, factors, gains, rotated, normals, placed)
+    runs = problem.plane_runs
+    scales, gains, factors, rotated = _corrected_rotated(problem.plane_points, problem.plane_basis, runs, state)
+    placed = rotated + runs.spread(state.camera_translations[runs.camera])
+    normals = runs.spread(state.plane_normals[runs.other])
+    residuals = np.einsum("ni,ni->n", normals, placed) - runs.spread(state.plane_offsets[runs.other])
+    return _Terms(residuals, scales, gains, factors, rotated, normals, placed)
 
 
 def _prior_entries(problem: Problem) -> tuple[np.ndarray, np.ndarray]:
@@ -379,16 +460,35 @@ def _prior_entries(problem: Problem) -> tuple[np.ndarray, np.ndarray]:
     return np.repeat(cameras, problem.terms), np.tile(np.arange(problem.terms), len(cameras))
 
 
+@dataclass(frozen=True, slots=True, eq=False)
+class _Evaluation:
+    """The problem at one parameter vector: its ``state`` and the terms of its face point rows
+    (``points``) and plane point rows (``planes``), which the residuals and the Jacobian share."""
+
+    state: State
+    points: _Terms
+    planes: _Terms
+
+
+def _evaluate(problem: Problem, layout: Layout, x: np.ndarray) -> _Evaluation:
+    """The :class:`_Evaluation` at ``x``."""
+    state = unpack(problem, layout, x)
+    return _Evaluation(state, _terms(problem, state), _plane_terms(problem, state))
+
+
 def residual_vector(problem: Problem, layout: Layout, x: np.ndarray) -> np.ndarray:
     """Point residuals (N,) in sensor units (metres), plane point residuals (M,) weighted, then the
     field prior's rows (F,)."""
-    state = unpack(problem, layout, x)
-    terms = _terms(problem, state)
-    planes = _plane_terms(problem, state)
+    return _residuals(problem, _evaluate(problem, layout, x))
+
+
+def _residuals(problem: Problem, evaluation: _Evaluation) -> np.ndarray:
     cameras, fields = _prior_entries(problem)
-    prior = problem.prior_weight * state.fields[cameras, fields]
-    plane_residuals = problem.plane_weights * planes.residuals / planes.factors
-    return np.concatenate([terms.residuals / terms.factors, plane_residuals, prior])
+    prior = problem.prior_weight * evaluation.state.fields[cameras, fields]
+    points, planes = evaluation.points, evaluation.planes
+    return np.concatenate(
+        [points.residuals / points.factors, problem.plane_weights * planes.residuals / planes.factors, prior]
+    )
 
 
 def left_jacobians(rotvecs: np.ndarray) -> np.ndarray:
@@ -404,54 +504,81 @@ def left_jacobians(rotvecs: np.ndarray) -> np.ndarray:
     return np.eye(3) + first * k + second * (k @ k)
 
 
-def point_blocks(problem: Problem, state: State) -> tuple[np.ndarray, np.ndarray]:
-    """Derivatives of each point residual: camera block (N, 7 + K) and cube block (N, 6).
+def _left_maps(rotvecs: np.ndarray, width: int) -> np.ndarray:
+    """(B, width, width): the left Jacobian of each rotation vector (B, 3) on a block's first three
+    entries, identity on the rest; carries a block's derivatives by a turn to those by its unknowns."""
+    maps = np.broadcast_to(np.eye(width), (len(rotvecs), width, width)).copy()
+    maps[:, :3, :3] = left_jacobians(rotvecs)
+    return maps
 
-    Camera block: rotation (3), translation (3), scale, field terms; cube block: rotation (3),
-    translation (3). Entries of unknowns that are not free are computed too; the layout drops them.
-    """
-    t = _terms(problem, state)
-    cam, pos = problem.point_camera, problem.point_position
-    inverse = 1.0 / t.factors
-    d_camera = np.einsum("ni,nij->nj", np.cross(t.rotated, t.normals), left_jacobians(state.camera_rotvecs)[cam])
-    d_cube = np.einsum("ni,nij->nj", np.cross(t.normals, t.offsets), left_jacobians(state.cube_rotvecs)[pos])
+
+def _plane_maps(problem: Problem, state: State) -> np.ndarray:
+    """(S, 4, 3): a plane's turn (3) to its two tangent parameters (``J_l T``), its offset to itself."""
+    maps = np.zeros((len(problem.plane_offsets), PLANE_PARAMS + 1, PLANE_PARAMS))
+    maps[:, :3, :PLANE_TANGENTS] = left_jacobians(state.plane_rotvecs) @ problem.plane_tangents
+    maps[:, 3, PLANE_TANGENTS] = 1.0
+    return maps
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise cross products (N, 3) of a and b (N, 3); np.cross's generality (moved axes, copies)
+    costs twice this on long arrays."""
+    out = np.empty_like(a)
+    out[:, 0] = a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1]
+    out[:, 1] = a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2]
+    out[:, 2] = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
+    return out
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class _Derivatives:
+    """Derivatives of the (weighted) residuals ``rho`` of some rows, before the left Jacobians and
+    the whitening: by their camera's turn (N, 3), translation (N, 3) and scale (N,), by its field
+    coefficient ``j`` as ``field * basis[:, j]`` ((N,), (N, K)); ``other``: by their cube's turn
+    and translation (N, 6), or by their plane's turn and offset (N, 4)."""
+
+    rotation: np.ndarray
+    translation: np.ndarray
+    scale: np.ndarray
+    field: np.ndarray
+    basis: np.ndarray
+    other: np.ndarray
+
+    def camera(self, rows: slice) -> np.ndarray:
+        """The camera block's derivatives (rows, 7 + K): rotation, translation, scale, field terms."""
+        return np.column_stack(
+            [self.rotation[rows], self.translation[rows], self.scale[rows], self.basis[rows] * self.field[rows, None]]
+        )
+
+
+def _camera_derivatives(
+    terms: _Terms, weights: np.ndarray | float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The camera's part of :class:`_Derivatives` for rows ``weights * r / (s * (1 + field))``."""
+    inverse = (weights / terms.factors)[:, None]
     # d rho / d s and d rho / d c_j share  w = m . R_c q - r  (rho as in the module docstring).
-    shared = np.einsum("ni,ni->n", t.normals, t.rotated) - t.residuals
-    scales = state.scales[cam]
-    camera_block = np.column_stack(
-        [
-            d_camera * inverse[:, None],
-            t.normals * inverse[:, None],
-            shared / (scales**2 * t.gains),
-            problem.basis * (shared / (scales * t.gains**2))[:, None],
-        ]
+    shared = (np.einsum("ni,ni->n", terms.normals, terms.rotated) - terms.residuals) * weights
+    return (
+        _cross(terms.rotated, terms.normals) * inverse,
+        terms.normals * inverse,
+        shared / (terms.scales**2 * terms.gains),
+        shared / (terms.scales * terms.gains**2),
     )
-    cube_block = np.column_stack([d_cube * inverse[:, None], -t.normals * inverse[:, None]])
-    return camera_block, cube_block
 
 
-def plane_blocks(problem: Problem, state: State) -> tuple[np.ndarray, np.ndarray]:
-    """Derivatives of each weighted plane point residual: camera block (M, 7 + K) as in
-    :func:`point_blocks`, and plane block (M, 3): two tangent turns of the normal, then the offset."""
-    t = _plane_terms(problem, state)
-    cam, plane = problem.plane_camera, problem.plane_index
-    inverse = problem.plane_weights / t.factors
-    d_camera = np.einsum("ni,nij->nj", np.cross(t.rotated, t.normals), left_jacobians(state.camera_rotvecs)[cam])
-    shared = (np.einsum("ni,ni->n", t.normals, t.rotated) - t.residuals) * problem.plane_weights
-    scales = state.scales[cam]
-    camera_block = np.column_stack(
-        [
-            d_camera * inverse[:, None],
-            t.normals * inverse[:, None],
-            shared / (scales**2 * t.gains),
-            problem.plane_basis * (shared / (scales * t.gains**2))[:, None],
-        ]
-    )
-    # n = exp(T a) n0 turns by  dn = -[n]x J_l dw,  so  d r / d a = (n x p) . J_l T  with p the placed point.
-    turns = left_jacobians(state.plane_rotvecs) @ problem.plane_tangents
-    d_turn = np.einsum("ni,nij->nj", np.cross(t.normals, t.offsets), turns[plane])
-    plane_block = np.column_stack([d_turn * inverse[:, None], -inverse])
-    return camera_block, plane_block
+def _point_derivatives(problem: Problem, terms: _Terms) -> _Derivatives:
+    rotation, translation, scale, field = _camera_derivatives(terms, 1.0)
+    cube = np.column_stack([_cross(terms.normals, terms.offsets) / terms.factors[:, None], -translation])
+    return _Derivatives(rotation, translation, scale, field, problem.basis, cube)
+
+
+def _plane_derivatives(problem: Problem, terms: _Terms) -> _Derivatives:
+    rotation, translation, scale, field = _camera_derivatives(terms, problem.plane_weights)
+    inverse = problem.plane_weights / terms.factors
+    # A turn w of the normal moves it by  dn = w x n,  so  d r / d w = n x p  with p the placed point;
+    # the plane's map carries the turn to the tangent parameters a (w = J_l T da, see _plane_maps).
+    plane = np.column_stack([_cross(terms.normals, terms.offsets) * inverse[:, None], -inverse])
+    return _Derivatives(rotation, translation, scale, field, problem.plane_basis, plane)
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -461,8 +588,9 @@ class Preconditioner:
     ``camera`` (C, 7 + K, 7 + K), ``cube`` (P, 6, 6) and ``plane`` (S, 3, 3) padded blocks (zero
     where not free); ``matrix`` the sparse B (size, size). Within a camera the scale, the field and the pose are
     strongly correlated (a field term over a small patch of the image looks like the scale plus a
-    tilt); whitening them keeps the inner iterations of the sparse trust-region solver few. A
-    block-diagonal B keeps the Jacobian's sparsity pattern.
+    tilt); whitening them keeps the normal equations well conditioned (and the inner iterations of
+    the finite-difference check's iterative solver few). A block-diagonal B keeps the Jacobian's
+    sparsity pattern.
     """
 
     camera: np.ndarray
@@ -498,93 +626,113 @@ def _block_matrix(blocks: Sequence[tuple[np.ndarray, np.ndarray]], size: int) ->
     return coo_matrix((np.concatenate(data), (np.concatenate(rows), np.concatenate(cols))), shape=(size, size)).tocsr()
 
 
+def _sandwich(grams: np.ndarray, maps: np.ndarray) -> np.ndarray:
+    """``M^T G M`` per block: the Gram matrix of derivatives carried through their maps ``M``."""
+    return maps.transpose(0, 2, 1) @ grams @ maps
+
+
 def make_preconditioner(problem: Problem, layout: Layout, x: np.ndarray) -> Preconditioner:
     """Whitening blocks from the Jacobian at ``x`` (see :class:`Preconditioner`)."""
-    state = unpack(problem, layout, x)
-    camera_block, cube_block = point_blocks(problem, state)
-    plane_camera_block, plane_block = plane_blocks(problem, state)
+    evaluation = _evaluate(problem, layout, x)
+    state = evaluation.state
     valid = layout.camera_valid
     width = valid.shape[1]
-    camera = np.zeros((len(problem.serials), width, width))
-    point_camera, point_position = problem.point_camera, problem.point_position
-    for c in range(len(problem.serials)):
-        rows = camera_block[point_camera == c]
-        plane_rows = plane_camera_block[problem.plane_camera == c]
-        gram = rows.T @ rows + plane_rows.T @ plane_rows
-        gram[CAMERA_FIXED:, CAMERA_FIXED:] += problem.prior_weight**2 * np.eye(problem.terms)
-        camera[c] = _whitening(gram, valid[c])
-    cube = np.zeros((len(problem.positions), POSE_PARAMS, POSE_PARAMS))
-    for k in range(len(problem.positions)):
-        rows = cube_block[point_position == k]
-        cube[k] = _whitening(rows.T @ rows, np.ones(POSE_PARAMS, dtype=bool))
-    plane = np.zeros((len(problem.plane_offsets), PLANE_PARAMS, PLANE_PARAMS))
-    for j in range(len(plane)):
-        rows = plane_block[problem.plane_index == j]
-        plane[j] = _whitening(rows.T @ rows, np.ones(PLANE_PARAMS, dtype=bool))
-    blocks = [(layout.camera_columns[c][valid[c]], camera[c][np.ix_(valid[c], valid[c])]) for c in range(len(camera))]
-    blocks += [(layout.cube_columns[k], cube[k]) for k in range(len(cube))]
-    blocks += [(layout.plane_columns[j], plane[j]) for j in range(len(plane))]
+    cameras, positions, planes = len(problem.serials), len(problem.positions), len(problem.plane_offsets)
+    camera_grams = np.zeros((cameras, width, width))
+    cube_grams = np.zeros((positions, POSE_PARAMS, POSE_PARAMS))
+    plane_grams = np.zeros((planes, PLANE_PARAMS + 1, PLANE_PARAMS + 1))
+    for runs, derivatives, other_grams in (
+        (problem.point_runs, _point_derivatives(problem, evaluation.points), cube_grams),
+        (problem.plane_runs, _plane_derivatives(problem, evaluation.planes), plane_grams),
+    ):
+        for rows, camera, other in runs:
+            features, others = derivatives.camera(rows), derivatives.other[rows]
+            camera_grams[camera] += features.T @ features
+            other_grams[other] += others.T @ others
+    camera_grams = _sandwich(camera_grams, _left_maps(state.camera_rotvecs, width))
+    camera_grams[:, CAMERA_FIXED:, CAMERA_FIXED:] += problem.prior_weight**2 * np.eye(problem.terms)
+    cube_grams = _sandwich(cube_grams, _left_maps(state.cube_rotvecs, POSE_PARAMS))
+    plane_grams = _sandwich(plane_grams, _plane_maps(problem, state))
+    camera = np.array([_whitening(gram, free) for gram, free in zip(camera_grams, valid, strict=True)])
+    cube, plane = np.zeros_like(cube_grams), np.zeros_like(plane_grams)
+    for whitened, grams in ((cube, cube_grams), (plane, plane_grams)):
+        for k, gram in enumerate(grams):
+            whitened[k] = _whitening(gram, np.ones(len(gram), dtype=bool))
+    blocks = [(layout.camera_columns[c][valid[c]], camera[c][np.ix_(valid[c], valid[c])]) for c in range(cameras)]
+    blocks += [(layout.cube_columns[k], cube[k]) for k in range(positions)]
+    blocks += [(layout.plane_columns[j], plane[j]) for j in range(planes)]
     return Preconditioner(camera, cube, plane, _block_matrix(blocks, layout.size))
+
+
+def _row_groups(problem: Problem, layout: Layout) -> list[tuple[slice, np.ndarray]]:
+    """Every group of consecutive rows of the Jacobian that share their columns, with those columns:
+    each run of point rows (its camera's free entries, then its cube's six), each run of plane
+    point rows (its camera's, then its plane's three), and each camera's prior rows (its camera's
+    whole block, because the preconditioner mixes a camera's entries). In row order."""
+    camera_columns = [columns[free] for columns, free in zip(layout.camera_columns, layout.camera_valid, strict=True)]
+    groups = []
+    start = 0
+    for runs, other_columns in ((problem.point_runs, layout.cube_columns), (problem.plane_runs, layout.plane_columns)):
+        for rows, camera, other in runs:
+            columns = np.concatenate([camera_columns[camera], other_columns[other]])
+            groups.append((slice(start + rows.start, start + rows.stop), columns))
+        start += int(runs.bounds[-1])
+    for camera in np.flatnonzero(problem.field_free).tolist():
+        groups.append((slice(start, start + problem.terms), camera_columns[camera]))
+        start += problem.terms
+    return groups
+
+
+def _jacobian_blocks(
+    problem: Problem, layout: Layout, evaluation: _Evaluation, precondition: Preconditioner
+) -> Iterator[np.ndarray]:
+    """The Jacobian of the residuals at ``evaluation`` with respect to ``z`` of ``precondition``
+    (``x = x0 + B z``), group by group of :func:`_row_groups`: (rows, columns) dense each."""
+    state = evaluation.state
+    valid = layout.camera_valid
+    # A block's left Jacobian and its whitening fold into one small map, applied once per run.
+    camera_maps = [
+        block[:, free]
+        for block, free in zip(
+            _left_maps(state.camera_rotvecs, valid.shape[1]) @ precondition.camera, valid, strict=True
+        )
+    ]
+    for runs, derivatives, maps in (
+        (
+            problem.point_runs,
+            _point_derivatives(problem, evaluation.points),
+            _left_maps(state.cube_rotvecs, POSE_PARAMS) @ precondition.cube,
+        ),
+        (
+            problem.plane_runs,
+            _plane_derivatives(problem, evaluation.planes),
+            _plane_maps(problem, state) @ precondition.plane,
+        ),
+    ):
+        for rows, camera, other in runs:
+            yield np.hstack([derivatives.camera(rows) @ camera_maps[camera], derivatives.other[rows] @ maps[other]])
+    for camera in np.flatnonzero(problem.field_free).tolist():
+        yield problem.prior_weight * precondition.camera[camera, CAMERA_FIXED:][:, valid[camera]]
 
 
 @dataclass(frozen=True, slots=True, eq=False)
 class Sparsity:
-    """The Jacobian's fixed CSR structure.
+    """The Jacobian's fixed CSR structure ``indptr``, ``indices``: the rows of :func:`_row_groups`."""
 
-    Point rows: ``columns`` (N, 7 + K + 6) (camera block, then cube block), ``mask`` where free;
-    plane point rows after them: ``plane_columns`` (M, 7 + K + 3) (camera block, then plane block),
-    ``plane_mask``. Prior rows (``prior_cameras``, ``prior_terms`` (F,)) span their camera's whole
-    block, because the preconditioner mixes a camera's entries. ``camera_rows`` /
-    ``position_rows``: the point rows of each camera / position; ``camera_plane_rows`` /
-    ``plane_rows``: the plane point rows of each camera / plane.
-    """
-
-    columns: np.ndarray
-    mask: np.ndarray
-    plane_columns: np.ndarray
-    plane_mask: np.ndarray
     indptr: np.ndarray
     indices: np.ndarray
-    prior_cameras: np.ndarray
-    prior_terms: np.ndarray
-    camera_rows: tuple[np.ndarray, ...]
-    position_rows: tuple[np.ndarray, ...]
-    camera_plane_rows: tuple[np.ndarray, ...]
-    plane_rows: tuple[np.ndarray, ...]
 
 
 def make_sparsity(problem: Problem, layout: Layout) -> Sparsity:
     """The CSR structure shared by every Jacobian of this problem (with or without preconditioner)."""
-    columns = np.column_stack(
-        [layout.camera_columns[problem.point_camera], layout.cube_columns[problem.point_position]]
-    )
-    mask = columns >= 0
-    plane_columns = np.column_stack(
-        [layout.camera_columns[problem.plane_camera], layout.plane_columns[problem.plane_index]]
-    )
-    plane_mask = plane_columns >= 0
-    prior_cameras, prior_terms = _prior_entries(problem)
-    prior_columns = [layout.camera_columns[c][layout.camera_valid[c]] for c in prior_cameras]
-    counts = np.concatenate(
-        [mask.sum(axis=1), plane_mask.sum(axis=1), [len(c) for c in prior_columns]]
-    ).astype(np.int64)
+    groups = _row_groups(problem, layout)
+    empty = np.empty(0, dtype=np.int64)
+    counts = np.concatenate([empty, *(np.full(rows.stop - rows.start, len(columns)) for rows, columns in groups)])
+    indices = np.concatenate([empty, *(np.tile(columns, rows.stop - rows.start) for rows, columns in groups)])
     indptr = np.concatenate([[0], np.cumsum(counts)])
-    indices = np.concatenate([columns[mask], plane_columns[plane_mask], *prior_columns]).astype(np.int64)
-    cameras = range(len(problem.serials))
-    return Sparsity(
-        columns=columns,
-        mask=mask,
-        plane_columns=plane_columns,
-        plane_mask=plane_mask,
-        indptr=indptr,
-        indices=indices,
-        prior_cameras=prior_cameras,
-        prior_terms=prior_terms,
-        camera_rows=tuple(np.flatnonzero(problem.point_camera == c) for c in cameras),
-        position_rows=tuple(np.flatnonzero(problem.point_position == k) for k in range(len(problem.positions))),
-        camera_plane_rows=tuple(np.flatnonzero(problem.plane_camera == c) for c in cameras),
-        plane_rows=tuple(np.flatnonzero(problem.plane_index == j) for j in range(len(problem.plane_offsets))),
-    )
+    # scipy picks the index type once (32 bits where it fits); every Jacobian reuses these arrays uncopied.
+    pattern = csr_matrix((np.ones(len(indices)), indices, indptr), shape=(len(counts), layout.size))
+    return Sparsity(pattern.indptr, pattern.indices)
 
 
 def jacobian_matrix(
@@ -599,27 +747,10 @@ def jacobian_matrix(
     With a ``preconditioner`` it is the Jacobian with respect to ``z``, where ``x = x0 + B z``.
     """
     precondition = preconditioner or identity_preconditioner(problem, layout)
-    state = unpack(problem, layout, x)
-    camera_block, cube_block = point_blocks(problem, state)
-    plane_camera_block, plane_block = plane_blocks(problem, state)
-    if preconditioner is not None:
-        # Row groups rather than a per-row gather: (N, 7 + K, 7 + K) copies would dominate the cost.
-        for c, rows in enumerate(sparsity.camera_rows):
-            camera_block[rows] = camera_block[rows] @ precondition.camera[c]
-        for k, rows in enumerate(sparsity.position_rows):
-            cube_block[rows] = cube_block[rows] @ precondition.cube[k]
-        for c, rows in enumerate(sparsity.camera_plane_rows):
-            plane_camera_block[rows] = plane_camera_block[rows] @ precondition.camera[c]
-        for j, rows in enumerate(sparsity.plane_rows):
-            plane_block[rows] = plane_block[rows] @ precondition.plane[j]
-    point_data = np.column_stack([camera_block, cube_block])[sparsity.mask]
-    plane_data = np.column_stack([plane_camera_block, plane_block])[sparsity.plane_mask]
-    valid = layout.camera_valid
-    prior_data = [
-        problem.prior_weight * precondition.camera[c, CAMERA_FIXED + j][valid[c]]
-        for c, j in zip(sparsity.prior_cameras, sparsity.prior_terms, strict=True)
-    ]
-    data = np.concatenate([point_data, plane_data, *prior_data])
+    data = np.empty(len(sparsity.indices))
+    blocks = _jacobian_blocks(problem, layout, _evaluate(problem, layout, x), precondition)
+    for (rows, _), block in zip(_row_groups(problem, layout), blocks, strict=True):
+        data[sparsity.indptr[rows.start] : sparsity.indptr[rows.stop]] = block.ravel()
     return csr_matrix((data, sparsity.indices, sparsity.indptr), shape=(len(sparsity.indptr) - 1, layout.size))
 
 
@@ -785,17 +916,20 @@ def build_problem(
             fields[i] = correction.coeffs
     sizes = tuple((intrinsics[s].width, intrinsics[s].height) if s in intrinsics else (0, 0) for s in serials)
     planes = _plane_rows(used, serials, free, cameras, params, intrinsics, rng)
+    obs_camera = np.array([camera_index[o.serial] for o in used], dtype=np.int64)
+    obs_position = np.array([position_index[o.position] for o in used], dtype=np.int64)
+    owner = np.concatenate(owner).astype(np.int64) if used else np.empty(0, dtype=np.int64)
     return Problem(
         serials=serials,
         image_sizes=sizes,
         positions=positions,
         observations=tuple(used),
-        obs_camera=np.array([camera_index[o.serial] for o in used], dtype=np.int64),
-        obs_position=np.array([position_index[o.position] for o in used], dtype=np.int64),
+        obs_camera=obs_camera,
+        obs_position=obs_position,
         points=np.concatenate(points) if used else np.empty((0, 3)),
         normals=np.concatenate(normals) if used else np.empty((0, 3)),
         half_edges=np.concatenate(half_edges) if used else np.empty(0),
-        owner=np.concatenate(owner).astype(np.int64) if used else np.empty(0, dtype=np.int64),
+        owner=owner,
         basis=np.concatenate(basis) if used else np.empty((0, terms)),
         field_free=free,
         camera_poses=np.array([cameras[s].T_reference_from_camera for s in serials]),
@@ -813,13 +947,16 @@ def build_problem(
         plane_index=planes.index,
         plane_weights=planes.weights,
         plane_basis=planes.basis,
+        point_runs=find_runs(obs_camera[owner], obs_position[owner]),
+        plane_runs=find_runs(planes.camera, planes.index),
     )
 
 
 @dataclass(frozen=True, slots=True, eq=False)
 class Solution:
-    """A solved problem: scipy's ``optimum`` (in the preconditioned variables ``z``), the ``state``
-    at ``x = x0 + B z`` and the same as :class:`CameraState` per serial and cube pose per position."""
+    """A solved problem: the solver's ``optimum`` (in the preconditioned variables ``z``), ``normal``
+    (size, size) ``J^T J`` of its loss-weighted Jacobian in ``z`` there, the ``state`` at
+    ``x = x0 + B z`` and the same as :class:`CameraState` per serial and cube pose per position."""
 
     problem: Problem
     layout: Layout
@@ -827,6 +964,7 @@ class Solution:
     x: np.ndarray
     state: State
     optimum: OptimizeResult
+    normal: np.ndarray
     cameras: dict[str, CameraState]
     cube_poses: dict[str, np.ndarray]
 
@@ -844,7 +982,8 @@ class Solution:
             for i, serial in enumerate(self.problem.serials)
             if i > 0
         }
-        return pose_uncertainty(self.optimum.jac, self.preconditioner.matrix, self.optimum.cost, columns)
+        optimum = self.optimum
+        return pose_uncertainty(self.normal, len(optimum.fun), self.preconditioner.matrix, optimum.cost, columns)
 
     def shared_planes(self) -> tuple[SharedPlane, ...]:
         """The shared planes as solved, with their points' RMS residual (sensor units)."""
@@ -860,49 +999,216 @@ class Solution:
         return tuple(planes)
 
 
-def solve(problem: Problem, params: RefinementParams, jacobian: str = "analytic") -> Solution:
-    """Solve one problem with scipy's trust-region reflective least squares and a sparse Jacobian.
+def _robust_cost(residuals: np.ndarray, params: RefinementParams) -> tuple[float, np.ndarray, np.ndarray]:
+    """Half the robust sum of squares (metres^2) of residuals (R,) metres, the loss's slope (R,) and
+    the Gauss-Newton weights (R,) of the rows, as scipy's least_squares takes them: its model of
+    the cost is ``sum(weights * (J p)^2) / 2 + (slope * r) . J p``."""
+    scale = params.robust_scale_m
+    values, slope, curvature = LOSSES[params.robust_loss]((residuals / scale) ** 2)
+    weights = np.maximum(slope + 2 * curvature * (residuals / scale) ** 2, EPS)
+    return 0.5 * scale**2 * float(np.sum(values)), slope, weights
 
-    ``jacobian``: ``"analytic"`` (default) or ``"2-point"`` (finite differences on the same
-    ``jac_sparsity`` pattern; slower, for checking the analytic one). Both run in the whitened
-    variables of :func:`make_preconditioner`.
+
+def _normal_equations(
+    groups: Sequence[tuple[slice, np.ndarray]],
+    blocks: Iterable[np.ndarray],
+    weights: np.ndarray,
+    residuals: np.ndarray,
+    size: int,
+) -> tuple[np.ndarray, np.ndarray]:
+    """``J^T diag(weights) J`` (size, size) and ``J^T residuals`` (size,) of the Jacobian given by its
+    row groups (see :func:`_row_groups`, :func:`_jacobian_blocks`): one dense product per group."""
+    normal, gradient = np.zeros((size, size)), np.zeros(size)
+    for (rows, columns), block in zip(groups, blocks, strict=True):
+        normal[np.ix_(columns, columns)] += block.T @ (block * weights[rows, None])
+        gradient[columns] += block.T @ residuals[rows]
+    return normal, gradient
+
+
+def _trust_region_step(
+    eigenvalues: np.ndarray, vectors: np.ndarray, gradient: np.ndarray, radius: float, alpha: float, rows: int
+) -> tuple[np.ndarray, float]:
+    """The step ``p`` of least ``|J p + r|`` within ``|p| <= radius`` and its Levenberg-Marquardt
+    parameter ``alpha``, from ``J^T J = V diag(eigenvalues) V^T`` (eigenvalues ascending) and the
+    gradient ``J^T r``: the Gauss-Newton step if it fits, else ``(J^T J + alpha I) p = -J^T r``
+    with ``|p| = radius`` to 1 % (More 1977, as scipy's least_squares solves it; ``alpha`` the
+    previous step's value warm-starts it)."""
+    projected = vectors.T @ gradient
+    singular = np.sqrt(np.maximum(eigenvalues, 0.0))
+    full_rank = rows >= len(gradient) and singular[0] > EPS * rows * singular[-1]
+
+    def excess(a: float) -> tuple[float, float]:
+        """``|p(a)| - radius`` and its derivative in ``a``."""
+        denominator = eigenvalues + a
+        length = float(np.linalg.norm(projected / denominator))
+        return length - radius, -float(np.sum(projected**2 / denominator**3)) / length
+
+    if full_rank:
+        step = -vectors @ (projected / eigenvalues)
+        if np.linalg.norm(step) <= radius:
+            return step, 0.0
+    upper = float(np.linalg.norm(projected)) / radius
+    lower = 0.0
+    if full_rank:
+        value, slope = excess(0.0)
+        lower = -value / slope
+    elif alpha == 0:
+        alpha = max(1e-3 * upper, (lower * upper) ** 0.5)
+    for _ in range(TRUST_REGION_ITERATIONS):
+        if not lower <= alpha <= upper:
+            alpha = max(1e-3 * upper, (lower * upper) ** 0.5)
+        value, slope = excess(alpha)
+        if value < 0:
+            upper = alpha
+        ratio = value / slope
+        lower = max(lower, alpha - ratio)
+        alpha -= (value + radius) * ratio / radius
+        if abs(value) < TRUST_REGION_RTOL * radius:
+            break
+    step = -vectors @ (projected / (eigenvalues + alpha))
+    return step * (radius / np.linalg.norm(step)), alpha
+
+
+def _radius_update(radius: float, actual: float, predicted: float, step_norm: float) -> tuple[float, float]:
+    """The next trust-region radius and the ratio of the actual to the predicted cost reduction."""
+    ratio = actual / predicted if predicted > 0 else float(predicted == actual == 0)
+    if ratio < 0.25:
+        return 0.25 * step_norm, ratio
+    if ratio > 0.75 and step_norm > 0.95 * radius:
+        return 2.0 * radius, ratio
+    return radius, ratio
+
+
+def trust_region_solve(
+    residuals: Callable[[np.ndarray], np.ndarray],
+    normal_equations: Callable[[np.ndarray, np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]],
+    size: int,
+    params: RefinementParams,
+) -> tuple[OptimizeResult, np.ndarray]:
+    """Robust least squares from ``z = 0`` over ``size`` unknowns: scipy's trust-region reflective
+    method without bounds (``least_squares(method="trf", x_scale="jac")`` with ``params``' loss,
+    tolerance ``SOLVER_TOLERANCE`` and at most ``params.max_evaluations`` residual evaluations),
+    each step solved exactly from the dense normal equations.
+
+    ``normal_equations(z, weights, r)``: ``J^T diag(weights) J`` and ``J^T r`` of the Jacobian at
+    ``z``, where ``residuals`` was evaluated last. There are only a few hundred unknowns however
+    many rows, so the normal equations and their eigendecomposition cost about one Jacobian, where
+    scipy's iterative inner solver took ~60 products with the whole Jacobian per step. Returns the
+    optimum as scipy's (``x``, ``cost``, ``fun`` (residuals, without the loss), ``grad``,
+    ``optimality``, ``nfev``, ``njev``, ``status``, ``success``) and ``J^T J`` (size, size) of the
+    loss-weighted Jacobian there.
+    """
+    z = np.zeros(size)
+    f = residuals(z)
+    evaluations, linearisations = 1, 1
+    cost, slope, weights = _robust_cost(f, params)
+    normal, gradient = normal_equations(z, weights, slope * f)
+    # x_scale="jac": the unknowns scaled by the loss-weighted Jacobian's column norms, never shrinking.
+    column_norms = np.sqrt(np.diag(normal))
+    column_norms[column_norms == 0] = 1.0
+    radius, alpha, status = 1.0, 0.0, 0
+    while True:
+        if np.linalg.norm(gradient, ord=np.inf) < SOLVER_TOLERANCE:
+            status = 1
+        if status or evaluations == params.max_evaluations:
+            break
+        scale = 1.0 / column_norms
+        hessian, scaled_gradient = normal * np.outer(scale, scale), scale * gradient
+        eigenvalues, vectors = np.linalg.eigh(hessian)
+        reduction = -1.0
+        while reduction <= 0 and evaluations < params.max_evaluations:
+            scaled_step, alpha = _trust_region_step(eigenvalues, vectors, scaled_gradient, radius, alpha, len(f))
+            predicted = -(0.5 * scaled_step @ hessian @ scaled_step + scaled_gradient @ scaled_step)
+            step = scale * scaled_step
+            candidate = z + step
+            f_new = residuals(candidate)
+            evaluations += 1
+            scaled_norm = float(np.linalg.norm(scaled_step))
+            if not np.all(np.isfinite(f_new)):
+                radius = 0.25 * scaled_norm
+                continue
+            reduction = cost - _robust_cost(f_new, params)[0]
+            new_radius, ratio = _radius_update(radius, reduction, predicted, scaled_norm)
+            small_cost = reduction < SOLVER_TOLERANCE * cost and ratio > 0.25
+            small_step = np.linalg.norm(step) < SOLVER_TOLERANCE * (SOLVER_TOLERANCE + np.linalg.norm(z))
+            status = 4 if small_cost and small_step else 2 if small_cost else 3 if small_step else 0
+            if status:
+                break
+            alpha *= radius / new_radius
+            radius = new_radius
+        if reduction > 0:
+            z, f = candidate, f_new
+            linearisations += 1
+            cost, slope, weights = _robust_cost(f, params)
+            normal, gradient = normal_equations(z, weights, slope * f)
+            column_norms = np.maximum(np.sqrt(np.diag(normal)), column_norms)
+    optimum = OptimizeResult(
+        x=z,
+        cost=cost,
+        fun=f,
+        grad=gradient,
+        optimality=float(np.linalg.norm(gradient, ord=np.inf)),
+        nfev=evaluations,
+        njev=linearisations,
+        status=status,
+        success=status > 0,
+    )
+    return optimum, normal
+
+
+def solve(problem: Problem, params: RefinementParams, jacobian: str = "analytic") -> Solution:
+    """Solve one problem: robust least squares in the whitened variables of :func:`make_preconditioner`.
+
+    ``jacobian``: ``"analytic"`` (default: :func:`trust_region_solve` on the normal equations of the
+    analytic Jacobian) or ``"2-point"``: scipy's least_squares itself, the same method with finite
+    differences on the Jacobian's sparsity pattern and its iterative inner solver; slower, an
+    independent check of both the analytic Jacobian and the solver.
     """
     layout = make_layout(problem)
-    sparsity = make_sparsity(problem, layout)
     x0 = initial_vector(problem, layout)
     preconditioner = make_preconditioner(problem, layout, x0)
     matrix = preconditioner.matrix
 
+    # The solver asks for the normal equations where it has just evaluated the residuals.
+    @lru_cache(maxsize=1)
+    def evaluated(z: bytes) -> _Evaluation:
+        return _evaluate(problem, layout, x0 + matrix @ np.frombuffer(z))
+
     def residuals(z: np.ndarray) -> np.ndarray:
-        return residual_vector(problem, layout, x0 + matrix @ z)
+        return _residuals(problem, evaluated(z.tobytes()))
 
-    def analytic(z: np.ndarray) -> csr_matrix:
-        return jacobian_matrix(problem, layout, sparsity, x0 + matrix @ z, preconditioner)
-
-    options: dict[str, object] = {
-        "method": "trf",
-        "x_scale": "jac",
-        "loss": params.robust_loss,
-        "f_scale": params.robust_scale_m,
-        "max_nfev": params.max_evaluations,
-        "ftol": SOLVER_TOLERANCE,
-        "xtol": SOLVER_TOLERANCE,
-        "gtol": SOLVER_TOLERANCE,
-        "tr_solver": "lsmr",
-        "tr_options": {"atol": LSMR_TOLERANCE, "btol": LSMR_TOLERANCE},
-    }
     if jacobian == "analytic":
-        optimum = least_squares(residuals, np.zeros(layout.size), jac=analytic, **options)
+        groups = _row_groups(problem, layout)
+
+        def normal_equations(z: np.ndarray, weights: np.ndarray, r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            blocks = _jacobian_blocks(problem, layout, evaluated(z.tobytes()), preconditioner)
+            return _normal_equations(groups, blocks, weights, r, layout.size)
+
+        optimum, normal = trust_region_solve(residuals, normal_equations, layout.size, params)
     elif jacobian == "2-point":
-        pattern = sparsity_pattern(layout, sparsity)
-        optimum = least_squares(residuals, np.zeros(layout.size), jac="2-point", jac_sparsity=pattern, **options)
+        optimum = least_squares(
+            residuals,
+            np.zeros(layout.size),
+            jac="2-point",
+            jac_sparsity=sparsity_pattern(layout, make_sparsity(problem, layout)),
+            method="trf",
+            x_scale="jac",
+            loss=params.robust_loss,
+            f_scale=params.robust_scale_m,
+            max_nfev=params.max_evaluations,
+            ftol=SOLVER_TOLERANCE,
+            xtol=SOLVER_TOLERANCE,
+            gtol=SOLVER_TOLERANCE,
+            tr_solver="lsmr",
+            tr_options={"atol": LSMR_TOLERANCE, "btol": LSMR_TOLERANCE},
+        )
+        normal = (optimum.jac.T @ optimum.jac).toarray()
     else:
         raise CalibrationError(f"solve: jacobian must be 'analytic' or '2-point', got {jacobian!r}")
     x = x0 + matrix @ optimum.x
     state = unpack(problem, layout, x)
-    return Solution(
-        problem, layout, preconditioner, x, state, optimum, _camera_states(problem, state), _cube_states(problem, state)
-    )
+    cameras, cubes = _camera_states(problem, state), _cube_states(problem, state)
+    return Solution(problem, layout, preconditioner, x, state, optimum, normal, cameras, cubes)
 
 
 def _camera_states(problem: Problem, state: State) -> dict[str, CameraState]:

@@ -15,7 +15,7 @@ from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.sparse import csr_matrix, spmatrix
+from scipy.sparse import spmatrix
 from scipy.spatial.transform import Rotation
 
 from calibration.camera_model import Intrinsics
@@ -51,23 +51,21 @@ class PoseUncertainty:
 
 
 def pose_uncertainty(
-    jacobian: spmatrix | np.ndarray,
+    normal: np.ndarray,
+    rows: int,
     variables: spmatrix | np.ndarray,
     cost: float,
     columns: Mapping[str, np.ndarray],
 ) -> dict[str, PoseUncertainty]:
     """Per-camera pose uncertainty from a least-squares solution.
 
-    ``jacobian`` (M, n): the (robust-loss-modified) Jacobian at the solution with respect to the
-    solver's variables ``z``; ``variables`` (n, n): ``B`` in ``x = x0 + B z``; ``cost``: half the
-    (robust) sum of squares; ``columns``: serial -> the 6 columns of ``x`` holding that camera's
-    rotation vector (rad) and translation (m). The covariance is ``sigma^2 B (J^T J)^-1 B^T`` with
-    ``sigma^2 = 2 cost / (M - n)``.
+    ``normal`` (n, n): ``J^T J`` of the (robust-loss-modified) Jacobian J (``rows``, n) at the
+    solution with respect to the solver's variables ``z``; ``variables`` (n, n): ``B`` in
+    ``x = x0 + B z``; ``cost``: half the (robust) sum of squares; ``columns``: serial -> the 6
+    columns of ``x`` holding that camera's rotation vector (rad) and translation (m). The
+    covariance is ``sigma^2 B (J^T J)^-1 B^T`` with ``sigma^2 = 2 cost / (rows - n)``.
     """
-    rows, size = jacobian.shape
-    variance = 2.0 * cost / max(rows - size, 1)
-    matrix = csr_matrix(jacobian)
-    normal = (matrix.T @ matrix).toarray()
+    variance = 2.0 * cost / max(rows - len(normal), 1)
     basis = variables.toarray() if isinstance(variables, spmatrix) else np.asarray(variables)
     covariance = variance * basis @ np.linalg.pinv(normal, hermitian=True) @ basis.T
     result = {}
