@@ -42,14 +42,18 @@ EXTRINSIC_ATOL = 1e-6  # librealsense stores extrinsics as float32; a round trip
 FAULTY = "213622070102"
 
 
-@pytest.fixture(scope="module")
-def source_set(tmp_path_factory: pytest.TempPathFactory, scenario: Path) -> Path:
-    """A recording set of two captures of height 1, itself captured from the virtual booth."""
-    out = tmp_path_factory.mktemp("sets") / "source"
-    manager = CaptureManager(virtual(scenario), out, frames=FRAMES, summary=SummaryLevel.NONE)
+def capture_twice(scenario: Path, out: Path, summary: SummaryLevel) -> Path:
+    """A session of two captures of height 1 from the virtual booth, at ``out``."""
+    manager = CaptureManager(virtual(scenario), out, frames=FRAMES, summary=summary)
     for _ in range(2):
         manager.capture(1)
     return out
+
+
+@pytest.fixture(scope="module")
+def source_set(tmp_path_factory: pytest.TempPathFactory, scenario: Path) -> Path:
+    """A recording set of two captures of height 1, itself captured from the virtual booth."""
+    return capture_twice(scenario, tmp_path_factory.mktemp("sets") / "source", SummaryLevel.NONE)
 
 
 def virtual(scenario: Path, faults: Sequence[Fault] = ()) -> VirtualBackend:

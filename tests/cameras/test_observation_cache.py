@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from calibration.observation import CubeObservation, RejectedObservation
-from cameras.capture import CaptureManager, SummaryLevel
+from cameras.capture import SummaryLevel
 from cameras.observation_cache import (
     CACHE_SUFFIX,
     CachedExtraction,
@@ -24,19 +24,15 @@ from cameras.observation_cache import (
 )
 from cameras.recording_set import open_recording_set
 from service.pipeline import ObservationOutcome, booth_feature_params, extract_observations
-from tests.cameras.test_capture import FRAMES, virtual
+from tests.cameras.test_capture import capture_twice
 
-POSE_ATOL_M = 1e-6  # the in-memory burst's float64 intrinsics are stored as float32 in the .bag
+POSE_ATOL_M = 1e-12  # a capture extracts its burst as the file holds it: kept and re-read agree
 
 
 @pytest.fixture(scope="module")
 def session(tmp_path_factory: pytest.TempPathFactory, scenario: Path) -> Path:
-    """Two captures of height 1 on four cameras, taken as the service takes them."""
-    out = tmp_path_factory.mktemp("kept") / "session"
-    manager = CaptureManager(virtual(scenario), out, frames=FRAMES, summary=SummaryLevel.FACES)
-    for _ in range(2):
-        manager.capture(1)
-    return out
+    """Two captures of height 1 on four cameras, with the service's summary."""
+    return capture_twice(scenario, tmp_path_factory.mktemp("kept") / "session", SummaryLevel.FACES)
 
 
 def copy_without_kept_files(session: Path, out: Path) -> Path:
