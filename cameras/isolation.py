@@ -16,9 +16,13 @@ from concurrent.futures.process import BrokenProcessPool
 from typing import Any, TypeVar
 
 Result = TypeVar("Result")
-# Workers already run one per core; a multi-threaded BLAS in each oversubscribes the cores and
-# stalls (a cube fit went from 12 ms to 350 ms under load). Spawned children read these at start.
-SINGLE_THREAD_ENV = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+# Spawned children read these at start. Workers already run one per core; a multi-threaded BLAS in
+# each oversubscribes the cores and stalls (a cube fit went from 12 ms to 350 ms under load). numpy
+# asks for transparent huge pages on large arrays, and with on-demand compaction the kernel time that
+# costs grows under load: the global refinement of the standard set took 10.3-12.5 s with them and
+# 9.0-10.1 s without, beside two busy processes.
+WORKER_ENV = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1",
+              "NUMPY_MADVISE_HUGEPAGE": "0"}
 
 
 class WorkerCrashedError(RuntimeError):
@@ -78,7 +82,7 @@ def map_isolated(
     """
     results: dict[int, Result | BaseException] = {}
     context = multiprocessing.get_context("spawn")  # never fork a process that may hold librealsense
-    for name, value in SINGLE_THREAD_ENV.items():
+    for name, value in WORKER_ENV.items():
         os.environ.setdefault(name, value)
     pools: list[ProcessPoolExecutor] = []
 
@@ -121,7 +125,7 @@ class IsolatedPool:
 
     def _executor(self) -> ProcessPoolExecutor:
         if self._pool is None:
-            for name, value in SINGLE_THREAD_ENV.items():
+            for name, value in WORKER_ENV.items():
                 os.environ.setdefault(name, value)
             context = multiprocessing.get_context("spawn")  # never fork a process that may hold librealsense
             self._pool = ProcessPoolExecutor(max_workers=self._workers, mp_context=context)
