@@ -5,9 +5,9 @@ The source is a standard-booth recording set of two captures of one height, 4 fr
 The backend is opened (its reader processes started) and the first capture taken before the
 clock starts, as the service keeps both its readers and its extraction workers between captures;
 the second capture is timed. The figure also records that start-up and each summary level. The bound
-holds for the capture manager's default summary (segmentation); the service's three-face summary
-(the calibration's whole feature extraction per camera, in two worker processes kept between
-captures, its result kept for the calibration) is measured too.
+is checked for the capture manager's default summary (segmentation) and for the service's
+three-face summary (the calibration's whole feature extraction per camera, in two worker processes
+kept between captures, its result kept for the calibration).
 """
 
 from __future__ import annotations
@@ -77,4 +77,5 @@ def test_capturing_twelve_cameras_from_recordings_is_fast(one_position_set: Path
     session = open_recording_set(tmp_path / SummaryLevel.FACES.value)
     assert len(session.positions["h01-c2"]) == CAMERAS
     record("capture_speed", {"cameras": CAMERAS, "frames": FRAMES, "resolution": "848x480", **figures})
-    assert figures[f"capture_s[{SummaryLevel.SEGMENTATION}]"] <= CAPTURE_BUDGET_S, "the default summary level"
+    assert figures[f"capture_s[{SummaryLevel.SEGMENTATION}]"] <= CAPTURE_BUDGET_S, "the manager's default level"
+    assert figures[f"capture_s[{SummaryLevel.FACES}]"] <= CAPTURE_BUDGET_S, "the service's level"

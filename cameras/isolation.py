@@ -68,45 +68,6 @@ def run_isolated(
                 queue.appendleft((index, True))
 
 
-def map_isolated(
-    function: Callable[..., Result],
-    tasks: Sequence[tuple[Any, ...]],
-    workers: int = 2,
-    progress: Callable[[int, int], None] | None = None,
-) -> list[Result | BaseException]:
-    """``function(*task)`` for every task in ``workers`` spawned processes, results in task order.
-
-    An exception raised by ``function`` is returned in its task's place; a task whose process
-    crashed twice (in company, then alone) gets a ``WorkerCrashedError``. ``progress(done, total)``
-    is called as tasks finish.
-    """
-    results: dict[int, Result | BaseException] = {}
-    context = multiprocessing.get_context("spawn")  # never fork a process that may hold librealsense
-    for name, value in WORKER_ENV.items():
-        os.environ.setdefault(name, value)
-    pools: list[ProcessPoolExecutor] = []
-
-    def executor() -> ProcessPoolExecutor:
-        if not pools:
-            pools.append(ProcessPoolExecutor(max_workers=max(1, workers), mp_context=context))
-        return pools[0]
-
-    def discard(wait: bool = True) -> None:
-        if pools:
-            pools.pop().shutdown(wait=wait, cancel_futures=True)
-
-    try:
-        for index, result in run_isolated(executor, discard, function, tasks, workers):
-            results[index] = result
-            if progress is not None:
-                progress(len(results), len(tasks))
-    except BaseException:
-        discard(wait=False)  # a cancelled job or an interrupt must not wait for the tasks in flight
-        raise
-    discard()
-    return [results[i] for i in range(len(tasks))]
-
-
 class IsolatedPool:
     """Spawned worker processes kept for many calls; a task whose worker crashed is retried once, alone."""
 
@@ -118,9 +79,15 @@ class IsolatedPool:
         """Yield ``(task index, result or exception)`` as each task finishes (``cameras.isolation.run_isolated``)."""
         yield from run_isolated(self._executor, self.shutdown, function, tasks, self._workers)
 
-    def map(self, function: Callable[..., Any], tasks: Sequence[tuple[Any, ...]]) -> list[Any]:
-        """Every task's result or exception, in task order (see :meth:`run`)."""
-        results = dict(self.run(function, tasks))
+    def map(self, function: Callable[..., Any], tasks: Sequence[tuple[Any, ...]],
+            progress: Callable[[int, int], None] | None = None) -> list[Any]:
+        """Every task's result or exception, in task order (see :meth:`run`); ``progress(done,
+        total)`` is called as tasks finish."""
+        results: dict[int, Any] = {}
+        for index, result in self.run(function, tasks):
+            results[index] = result
+            if progress is not None:
+                progress(len(results), len(tasks))
         return [results[index] for index in range(len(tasks))]
 
     def _executor(self) -> ProcessPoolExecutor:
@@ -131,7 +98,30 @@ class IsolatedPool:
             self._pool = ProcessPoolExecutor(max_workers=self._workers, mp_context=context)
         return self._pool
 
-    def shutdown(self) -> None:
+    def shutdown(self, wait: bool = True) -> None:
+        """Stop the workers (``wait``: for the tasks in flight); the next task starts new ones."""
         if self._pool is not None:
-            self._pool.shutdown(wait=True, cancel_futures=True)
+            self._pool.shutdown(wait=wait, cancel_futures=True)
             self._pool = None
+
+
+def map_isolated(
+    function: Callable[..., Result],
+    tasks: Sequence[tuple[Any, ...]],
+    workers: int = 2,
+    progress: Callable[[int, int], None] | None = None,
+) -> list[Result | BaseException]:
+    """``function(*task)`` for every task in ``workers`` spawned processes, results in task order.
+
+    An exception raised by ``function`` is returned in its task's place; a task whose process
+    crashed twice (in company, then alone) gets a ``WorkerCrashedError``. ``progress(done, total)``
+    is called as tasks finish. The processes live for this call only (see :class:`IsolatedPool`).
+    """
+    pool = IsolatedPool(workers)
+    try:
+        results = pool.map(function, tasks, progress)
+    except BaseException:
+        pool.shutdown(wait=False)  # a cancelled job or an interrupt must not wait for the tasks in flight
+        raise
+    pool.shutdown()
+    return results

@@ -44,7 +44,6 @@ from cameras.recording import Recording
 
 CACHE_SUFFIX = ".features.npz"
 FORMAT = 1  # bump when the file's layout changes
-HASH_CHUNK_BYTES = 1 << 20
 # The modules whose code decides what feature extraction produces: a change in any invalidates caches.
 EXTRACTION_MODULES = (
     "calibration.camera_model", "calibration.cube_fit", "calibration.faces", "calibration.features",
@@ -106,11 +105,8 @@ def extraction_code_sha256() -> str:
 
 def recording_sha256(path: Path) -> str:
     """SHA-256 (hex) of a recording file's bytes."""
-    digest = hashlib.sha256()
     with open(path, "rb") as stream:
-        while chunk := stream.read(HASH_CHUNK_BYTES):
-            digest.update(chunk)
-    return digest.hexdigest()
+        return hashlib.file_digest(stream, "sha256").hexdigest()
 
 
 def cache_path(recording: Path) -> Path:

@@ -103,14 +103,12 @@ def booth_feature_params(booth: BoothConfig, scene_planes: bool = True) -> Featu
     return FeatureParams(segmentation=segmentation_params(booth), planes=planes)
 
 
-def observe_recording(path: Path, serial: str, position: str, edge_m: float, depth_scale_factor: float,
-                      params: FeatureParams) -> ObservationOutcome:
-    """Read one recording and extract the cube from its burst (runs in a worker process)."""
+def observe_recording(path: Path, serial: str, position: str, key: ExtractionKey) -> ObservationOutcome:
+    """Read one recording and extract the cube from its burst under ``key`` (runs in a worker process)."""
     started = time.perf_counter()
     try:
-        key = ExtractionKey(recording_sha256(path), params, edge_m, depth_scale_factor)
         recording = read_recording(path)
-    except (CameraError, OSError) as error:
+    except CameraError as error:
         return ObservationOutcome(serial, position, RejectedObservation(serial, position, str(error)), {})
     read_s = time.perf_counter() - started
     if recording.serial != serial:
@@ -121,15 +119,10 @@ def observe_recording(path: Path, serial: str, position: str, edge_m: float, dep
     return ObservationOutcome(serial, position, diagnostics.result, timings, recording.depth_intrinsics)
 
 
-def kept_observation(path: Path, serial: str, position: str, edge_m: float, depth_scale_factor: float,
-                     params: FeatureParams) -> ObservationOutcome | None:
+def kept_observation(path: Path, serial: str, position: str, key: ExtractionKey) -> ObservationOutcome | None:
     """The observation a capture kept beside the recording (``cameras.observation_cache``), if it
-    was made from this very file with these settings; None otherwise."""
+    was made under ``key`` (this very file, these settings); None otherwise."""
     started = time.perf_counter()
-    try:
-        key = ExtractionKey(recording_sha256(path), params, edge_m, depth_scale_factor)
-    except OSError:
-        return None  # the worker's read names the problem
     kept = load_extraction(path, key, position)
     if kept is None or kept.result.serial != serial:
         return None
@@ -137,32 +130,40 @@ def kept_observation(path: Path, serial: str, position: str, edge_m: float, dept
                               kept.depth_intrinsics)
 
 
+Task = tuple[Path, str, str, ExtractionKey]  # a recording to read and extract: path, serial, position, key
+
+
 def extract_observations(recordings: RecordingSet, params: FeatureParams, workers: int = 2,
                          progress: Callable[[int, int], None] | None = None) -> list[ObservationOutcome]:
     """Feature extraction for every recording of the set: the results captures kept where they
     match, the rest read and extracted in ``workers`` processes."""
     booth = recordings.booth
-    tasks = [
-        (path, serial, position, booth.cube_edge_m, booth.depth_scale.get(serial, 1.0), params)
-        for position, files in sorted(recordings.positions.items())
-        for serial, path in sorted(files.items())
-    ]
+
+    def look_up(position: str, serial: str, path: Path) -> ObservationOutcome | Task:
+        try:  # the digest keys the kept result and seeds a new extraction alike
+            key = ExtractionKey(recording_sha256(path), params, booth.cube_edge_m, booth.depth_scale.get(serial, 1.0))
+        except OSError as error:
+            return ObservationOutcome(serial, position, RejectedObservation(serial, position,
+                                                                            f"{path}: cannot be read: {error}"), {})
+        return kept_observation(path, serial, position, key) or (path, serial, position, key)
+
+    entries = [(position, serial, path) for position, files in sorted(recordings.positions.items())
+               for serial, path in sorted(files.items())]
     with ThreadPoolExecutor(max_workers=max(1, workers)) as pool:  # hashing releases the GIL
-        found = list(pool.map(lambda task: kept_observation(*task), tasks))
-    missing = [index for index, outcome in enumerate(found) if outcome is None]
-    kept = len(tasks) - len(missing)
-    if progress is not None and kept:
-        progress(kept, len(tasks))
-    report = (lambda done, _: progress(kept + done, len(tasks))) if progress is not None else None
-    extracted = map_isolated(observe_recording, [tasks[i] for i in missing], workers, report) if missing else []
-    outcomes = {index: outcome for index, outcome in enumerate(found) if outcome is not None}
+        found = list(pool.map(lambda entry: look_up(*entry), entries))
+    missing = [index for index, item in enumerate(found) if not isinstance(item, ObservationOutcome)]
+    done = len(found) - len(missing)
+    if progress is not None and done:
+        progress(done, len(found))
+    report = (lambda finished, _: progress(done + finished, len(found))) if progress is not None else None
+    extracted = map_isolated(observe_recording, [found[i] for i in missing], workers, report) if missing else []
     for index, outcome in zip(missing, extracted, strict=True):
         if isinstance(outcome, BaseException):
-            path, serial, position = tasks[index][:3]
+            path, serial, position, _ = found[index]
             reason = f"{path}: feature extraction failed: {outcome}"
             outcome = ObservationOutcome(serial, position, RejectedObservation(serial, position, reason), {})
-        outcomes[index] = outcome
-    return [outcomes[index] for index in range(len(tasks))]
+        found[index] = outcome
+    return found  # type: ignore[return-value]  # every task was replaced by its outcome
 
 
 def depth_intrinsics(outcomes: Sequence[ObservationOutcome]) -> dict[str, Intrinsics]:
