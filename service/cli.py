@@ -239,7 +239,7 @@ def _service_settings(args: argparse.Namespace) -> Settings:
 
 
 def _serve(args: argparse.Namespace) -> int:
-    from service.app import serve_command  # noqa: PLC0415
+    from service.server import serve_command  # noqa: PLC0415
 
     return serve_command(_service_settings(args))
 
@@ -290,7 +290,7 @@ def _add_token(commands: argparse._SubParsersAction) -> None:
 
 
 def _recalibrate(args: argparse.Namespace) -> int:
-    from service.app import recalibrate_command  # noqa: PLC0415
+    from service.server import recalibrate_command  # noqa: PLC0415
 
     return recalibrate_command(_service_settings(args))
 
@@ -310,7 +310,7 @@ def _add_recalibrate(commands: argparse._SubParsersAction) -> None:
 
 
 def _demo(args: argparse.Namespace) -> int:
-    from service.app import demo_command  # noqa: PLC0415
+    from service.server import demo_command  # noqa: PLC0415
 
     return demo_command(Path(args.data))
 

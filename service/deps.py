@@ -13,8 +13,9 @@ from typing import Annotated
 from fastapi import Depends, Request
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
-from service.app import CaptureDesk, ServiceContext
 from service.auth import Principal, authenticate, bearer_token, check_request_origin, require
+from service.capture_desk import CaptureDesk
+from service.context import ServiceContext
 from service.publishing import Publisher
 from service.store import Role, Store
 

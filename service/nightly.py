@@ -48,7 +48,7 @@ from service.store import JobRecord, JobStatus, NightlyRunRecord, ServiceError, 
 from service.worker import JobContext, JobKind, JobOutcome, JobRefusedError, JobSpec, Worker, check_usable
 
 if TYPE_CHECKING:
-    from service.app import ServiceContext
+    from service.context import ServiceContext
 
 logger = logging.getLogger(__name__)
 M_TO_MM = 1000.0

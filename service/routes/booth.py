@@ -4,9 +4,9 @@ from __future__ import annotations
 
 from fastapi import APIRouter
 
-from service.app import booth_heights
 from service.deps import ContextDep, ReaderDep
 from service.schemas import READ_ERRORS, BoothOut
+from service.simulated_booth import booth_heights
 
 router = APIRouter(prefix="/api", tags=["booth"], responses=READ_ERRORS)
 

@@ -17,7 +17,7 @@ from service.schemas import READ_ERRORS, WRITE_ERRORS, Activated, DiffOut, Page,
 from service.store import NotFoundError, Role, StoreError
 
 if TYPE_CHECKING:
-    from service.app import ServiceContext
+    from service.context import ServiceContext
 
 router = APIRouter(prefix="/api/extrinsics", tags=["extrinsics"], responses=READ_ERRORS)
 Format = Literal["json", "calibmarker"]

@@ -6,7 +6,6 @@ from typing import Annotated
 
 from fastapi import APIRouter, Header, status
 
-from service.app import booth_heights
 from service.deps import ContextDep, DeskDep, OperatorDep, StoreDep
 from service.routes.params import RowId
 from service.schemas import (
@@ -22,6 +21,7 @@ from service.schemas import (
     SessionOut,
     problem_responses,
 )
+from service.simulated_booth import booth_heights
 from service.store import ConflictError
 from service.worker import enqueue_calibration
 

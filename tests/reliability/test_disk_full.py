@@ -33,8 +33,9 @@ from cameras.interface import Burst, CameraBackend, StreamProfile
 from cameras.isolation import IsolatedPool
 from cameras.playback_backend import PlaybackBackend
 from cameras.recording import Recording
-from service.app import ServiceContext, create_app
+from service.app import create_app
 from service.auth import create_token
+from service.context import ServiceContext
 from service.publishing import GateVerdict
 from service.settings import load_settings
 from service.store import Role, open_store

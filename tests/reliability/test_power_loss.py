@@ -14,7 +14,7 @@ worker, capture desk), ``CaptureDesk.capture``, the worker's claim, job entry po
 precomputed calibration published through ``CalibrateHandler.finish`` and the Publisher), and a few
 real calibration jobs in the real job process. For each kill the parent picks a phase, waits until
 the child is in it, kills the child's process group after a random share of that phase's measured
-duration, reads where the kill landed, runs ``service.app.recover`` and checks everything.
+duration, reads where the kill landed, runs ``service.context.recover`` and checks everything.
 
 The default suite runs a short loop; ``-m reliability`` runs 200+ kills.
 """
@@ -55,7 +55,7 @@ from cameras.recording import DeviceInfo, Recording
 from cameras.recording_set import GROUND_TRUTH_FILE
 from cameras.synth import synthesize
 from cameras.virtual_backend import VirtualBackend
-from service.app import ServiceContext, build_context, recover
+from service.context import ServiceContext, build_context, recover
 from service.extrinsics_document import CameraExtrinsics, ExtrinsicsDocument
 from service.publishing import GateVerdict, Publisher
 from service.settings import Settings, load_settings

@@ -25,8 +25,9 @@ from cameras.playback import read_recording
 from cameras.playback_backend import PlaybackBackend
 from cameras.recording_set import load_ground_truth
 from cameras.synth import synthesize
-from service.app import LIVE_PREVIEW_HEIGHT, create_app
+from service.app import create_app
 from service.auth import create_token
+from service.capture_desk import LIVE_PREVIEW_HEIGHT
 from service.extrinsics_document import ExtrinsicsDocument
 from service.publishing import GateVerdict
 from service.settings import load_settings
@@ -239,16 +240,16 @@ def test_cameras_list_with_status_and_a_private_uncached_preview(booth: Booth) -
 
 
 def test_an_unchanged_frame_is_not_rendered_again(booth: Booth, monkeypatch: pytest.MonkeyPatch) -> None:
-    import service.app  # noqa: PLC0415
+    import service.capture_desk  # noqa: PLC0415
 
     renders: list[str] = []
-    real_render = service.app.render_preview
+    real_render = service.capture_desk.render_preview
 
     def counting_render(frame: Any, *args: Any) -> Any:
         renders.append(frame.serial)
         return real_render(frame, *args)
 
-    monkeypatch.setattr(service.app, "render_preview", counting_render)
+    monkeypatch.setattr(service.capture_desk, "render_preview", counting_render)
     first = booth.client.get("/api/cameras/213622070103/preview", headers=booth.operator)
     again = booth.client.get("/api/cameras/213622070103/preview", headers=booth.operator)
 

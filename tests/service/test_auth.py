@@ -215,7 +215,7 @@ def test_the_service_refuses_to_start_without_any_token_outside_demo(tmp_path: P
 def test_preview_requests_are_kept_out_of_the_access_log() -> None:
     import logging  # noqa: PLC0415
 
-    from service.app import PreviewAccessFilter  # noqa: PLC0415
+    from service.logs import PreviewAccessFilter  # noqa: PLC0415
 
     def access(path: str) -> logging.LogRecord:
         return logging.LogRecord("uvicorn.access", logging.INFO, "h11_impl.py", 1, '%s - "%s %s HTTP/%s" %d',

@@ -22,8 +22,9 @@ from cameras.bag_writer import write_bag
 from cameras.booth_config import booth_config_to_toml
 from cameras.synth import booth_config_for, synthesize
 from cameras.virtual_booth import VirtualBooth, build_booth, load_scenario, render_recording
-from service.app import ServiceContext, build_context, create_app
+from service.app import create_app
 from service.auth import create_token
+from service.context import ServiceContext, build_context
 from service.extrinsics_document import document_from_result
 from service.nightly import (
     CronError,

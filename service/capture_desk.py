@@ -1,0 +1,291 @@
+"""The capture desk: sessions and captures (one at a time, durable files, rows, events,
+idempotency), and who may use the cameras between captures and live previews."""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import json
+import sqlite3
+import threading
+import uuid
+from collections.abc import Iterator, Mapping
+from pathlib import Path
+from typing import Any
+
+from calibration.features import FeatureParams
+from calibration.rgbd import RGBDFrame
+from cameras.capture import (
+    CameraSummary,
+    CaptureManager,
+    CaptureStorageError,
+    PositionCapture,
+    SummaryLevel,
+    discard_position,
+    ensure_session,
+    free_bytes,
+    recover_session,
+)
+from cameras.errors import CameraError, CaptureError
+from cameras.isolation import IsolatedPool
+from cameras.recording_set import GROUND_TRUTH_FILE
+from service.errors import (
+    CaptureBusyError,
+    CaptureFailedError,
+    IdempotencyMismatchError,
+    NoFrameError,
+    PreviewBusyError,
+)
+from service.exports import write_text_atomically
+from service.previews import Preview, PreviewTap, render_preview
+from service.simulated_booth import simulated_ground_truth
+from service.store import IdempotentRequest, NotFoundError, SessionRecord, Store
+
+LIVE_PREVIEW_HEIGHT = 0  # the live booth ignores the height of a capture
+PREVIEW_FRAMES = 1
+PREVIEW_WAIT_S = 2.0  # a live preview waits this long for another camera's preview before showing the last frame
+PREVIEW_RETRY_AFTER_S = 1  # Retry-After of a preview refused while the cameras are busy
+PREVIEW_DRAIN_S = 30.0  # a capture waits this long for the live preview in flight (bounded by its own timeouts)
+INTERRUPTED_CAPTURE = "interrupted: the service stopped during this capture (found at start-up)"
+EVENT_BATCH = 500  # events read per query when start-up looks for captures without an end
+
+
+def summary_dict(summary: CameraSummary, session_folder: Path) -> dict[str, Any]:
+    """A camera's capture summary as the API reports it (file relative to the session)."""
+    return {
+        "serial": summary.serial,
+        "ok": summary.error is None and summary.path is not None,
+        "file": str(summary.path.relative_to(session_folder)) if summary.path is not None else None,
+        "frames_kept": summary.frames_kept,
+        "depth_fill_rate": summary.depth_fill_rate,
+        "cube_seen": summary.cube_seen,
+        "three_faces": summary.three_faces,
+        "note": summary.note,
+        "error": summary.error,
+    }
+
+
+def _request_hash(body: Mapping[str, Any]) -> str:
+    return hashlib.sha256(json.dumps(body, sort_keys=True).encode("utf-8")).hexdigest()
+
+
+class CameraGate:
+    """Who may use the cameras: one capture at a time, live previews one at a time, captures first.
+
+    A second capture is refused (CaptureBusyError naming the running one); a capture never is for a
+    preview: it waits for the one preview in flight to end, and no preview starts while it runs or
+    waits. A preview that cannot have the cameras within its wait gets ``False`` (show the last frame).
+    """
+
+    def __init__(self) -> None:
+        self._condition = threading.Condition()
+        self._capture = ""  # what is capturing (or waiting to), "" when nothing
+        self._preview = ""  # the camera being previewed, "" when none
+
+    @property
+    def capturing(self) -> str:
+        with self._condition:
+            return self._capture
+
+    @contextlib.contextmanager
+    def capture(self, what: str) -> Iterator[None]:
+        with self._condition:
+            if self._capture:
+                raise CaptureBusyError(f"{self._capture} is running; try again when it has finished")
+            self._capture = what
+            if not self._condition.wait_for(lambda: not self._preview, timeout=PREVIEW_DRAIN_S):
+                self._capture = ""
+                self._condition.notify_all()
+                raise CaptureFailedError(f"{what}: the live preview of camera {self._preview} did not end within "
+                                         f"{PREVIEW_DRAIN_S:g} s; the camera process may be hung")
+        try:
+            yield
+        finally:
+            with self._condition:
+                self._capture = ""
+                self._condition.notify_all()
+
+    @contextlib.contextmanager
+    def preview(self, serial: str) -> Iterator[bool]:
+        with self._condition:
+            free = self._condition.wait_for(lambda: self._capture or not self._preview, timeout=PREVIEW_WAIT_S)
+            granted = bool(free) and not self._capture
+            if granted:
+                self._preview = serial
+        try:
+            yield granted
+        finally:
+            if granted:
+                with self._condition:
+                    self._preview = ""
+                    self._condition.notify_all()
+
+
+class CaptureDesk:
+    """Sessions and captures: one capture at a time, durable files, rows, events, idempotency.
+
+    Every capture that starts emits a ``capture`` event ``running`` and exactly one end event with
+    the same ``capture_id``: ``done`` (recorded in the same transaction as the position) or
+    ``failed`` with the error; one a crash cut off is ended by :meth:`recover` at start-up.
+    ``min_free_bytes`` is the free space a capture must leave on the data folder's disk;
+    ``extractor`` the worker processes that extract each capture's cube (kept for the calibration).
+    """
+
+    def __init__(self, store: Store, backend: PreviewTap, sessions_dir: Path, feature_params: FeatureParams,
+                 min_free_bytes: int = 0, extractor: IsolatedPool | None = None) -> None:
+        self.store = store
+        self.backend = backend
+        self.sessions_dir = Path(sessions_dir)
+        self.feature_params = feature_params
+        self.min_free_bytes = min_free_bytes
+        self.extractor = extractor
+        self._gate = CameraGate()
+        # the rendered preview of each camera's latest frame, in memory only: segmenting and fitting
+        # the cube again for every refresh of an unchanged frame is what slowed the page's first load
+        self._previews: dict[str, tuple[RGBDFrame, Preview]] = {}
+        self._previews_lock = threading.Lock()
+
+    def create_session(self, kind: str = "full", name: str = "") -> SessionRecord:
+        session = self.store.create_session(kind, name)
+        ensure_session(self.sessions_dir / session.folder, self.backend.booth)
+        truth = simulated_ground_truth(self.backend.inner)
+        if truth is not None:  # a simulated booth knows the answer: reports measure against it
+            write_text_atomically(self.sessions_dir / session.folder / GROUND_TRUTH_FILE, json.dumps(truth, indent=1))
+        self.store.add_event("session", {"session_id": session.id, "kind": kind})
+        return session
+
+    def capture(self, session_id: int, height: int, request: IdempotentRequest | None = None) -> dict[str, Any]:
+        """Capture height ``height`` on every camera into the session; the per-camera summary.
+        ``request``: the Idempotency-Key request it answers, recorded with the position."""
+        session = self.store.session(session_id)
+        folder = self.sessions_dir / session.folder
+        with self._gate.capture(f"a capture of height {height} for session {session_id}"):
+            capture_id = uuid.uuid4().hex
+            try:
+                self.store.add_event("capture", {"session_id": session_id, "height": height, "status": "running",
+                                                 "capture_id": capture_id})
+            except sqlite3.Error as error:
+                if error.sqlite_errorcode == sqlite3.SQLITE_FULL:
+                    raise self._database_full(height, error, "nothing was captured") from error
+                raise
+            try:
+                return self._record(session_id, folder, height, capture_id, request)
+            except Exception as error:
+                with contextlib.suppress(sqlite3.Error):  # a full database: start-up recovery ends it instead
+                    self.store.add_event("capture", {"session_id": session_id, "height": height, "status": "failed",
+                                                     "capture_id": capture_id, "error": str(error)})
+                raise
+
+    def _record(self, session_id: int, folder: Path, height: int, capture_id: str,
+                request: IdempotentRequest | None) -> dict[str, Any]:
+        result = self._capture(folder, height)
+        cameras = [summary_dict(summary, folder) for summary in result.cameras]
+        if not result.written:
+            errors = "; ".join(f"{c['serial']}: {c['error']}" for c in cameras if c["error"])
+            raise CaptureFailedError(f"capture of height {height}: no camera delivered frames ({errors})")
+        done = {"session_id": session_id, "position": result.position, "height": height, "status": "done",
+                "capture_id": capture_id, "written": len(result.written), "failed": list(result.failed)}
+        body = {"position": result.position, "height": height, "source": result.source,
+                "elapsed_s": result.elapsed_s, "cameras": cameras}
+        try:
+            self.store.add_position(session_id, result.position, height, int(result.position.rsplit("-c", 1)[1]),
+                                    cameras, event=done, response=(request, body) if request is not None else None)
+        except Exception as error:
+            discard_position(folder / result.position)  # files the store does not know are no capture
+            if isinstance(error, sqlite3.Error) and error.sqlite_errorcode == sqlite3.SQLITE_FULL:
+                raise self._database_full(height, error, "the capture's files were removed") from error
+            raise
+        return body
+
+    def _database_full(self, height: int, error: sqlite3.Error, outcome: str) -> CaptureStorageError:
+        return CaptureStorageError(f"capture of height {height}: the database {self.store.path} is full ({error}); "
+                                   f"{outcome}", self.store.path.parent, free_bytes(self.store.path.parent))
+
+    def _capture(self, folder: Path, height: int) -> PositionCapture:
+        manager = CaptureManager(self.backend, folder, summary=SummaryLevel.FACES, feature_params=self.feature_params,
+                                 min_free_bytes=self.min_free_bytes, extractor=self.extractor)
+        try:
+            return manager.capture(height)
+        except CaptureError as error:
+            if isinstance(error.result, PositionCapture):
+                return error.result  # some cameras failed: the summary says which and why
+            raise CaptureFailedError(str(error)) from error
+        except CaptureStorageError:
+            raise
+        except CameraError as error:
+            raise CaptureFailedError(str(error)) from error
+
+    def recover(self) -> list[Path]:
+        """Start-up: sweep what interrupted captures left in every session, discard position folders
+        the store never recorded, and end every capture a crash left without an end event.
+        Returns the paths removed."""
+        removed = []
+        for session in self.store.sessions():
+            recorded = [position.name for position in self.store.positions(session.id)]
+            removed += recover_session(self.sessions_dir / session.folder, recorded)
+        started: dict[str, dict[str, Any]] = {}
+        ended: set[str] = set()
+        after = 0
+        while events := self.store.events_after(after, EVENT_BATCH):
+            for event in events:
+                capture_id = event.data.get("capture_id") if event.kind == "capture" else None
+                if capture_id is None:
+                    continue
+                if event.data.get("status") == "running":
+                    started[capture_id] = event.data
+                else:
+                    ended.add(capture_id)
+            after = events[-1].id
+        for capture_id, data in started.items():
+            if capture_id not in ended:
+                self.store.add_event("capture", {"session_id": data.get("session_id"), "height": data.get("height"),
+                                                 "status": "failed", "capture_id": capture_id,
+                                                 "error": INTERRUPTED_CAPTURE})
+        return removed
+
+    def capture_once(self, session_id: int, height: int, key: str | None) -> dict[str, Any]:
+        """``capture`` honouring an Idempotency-Key: a repeat returns the first response."""
+        if not key:
+            return self.capture(session_id, height)
+        request = IdempotentRequest(f"capture:{session_id}", key, _request_hash({"height": height}))
+        saved = self.store.idempotent_response(request.scope, key)
+        if saved is not None:
+            if saved.request_hash != request.request_hash:
+                raise IdempotencyMismatchError(f"Idempotency-Key {key!r} was used for a different request")
+            return saved.body
+        return self.capture(session_id, height, request)
+
+    def preview(self, serial: str) -> Preview:
+        """The camera's preview: a fresh frame on the live booth (the last one while the cameras are
+        busy capturing), the last captured one otherwise."""
+        booth = self.backend.booth
+        if serial not in booth.serials:
+            raise NotFoundError(f"camera {serial} is not in this booth")
+        frame = self._live_frame(serial) if self.backend.name == "live" else self.backend.latest(serial)
+        if frame is None:
+            raise NoFrameError(f"camera {serial} has no frame yet: capture a position first ({self.backend.name} "
+                               "booth: previews show the last capture)")
+        with self._previews_lock:
+            cached = self._previews.get(serial)
+        if cached is not None and cached[0] is frame:
+            return cached[1]
+        preview = render_preview(frame, self.feature_params, booth.cube_edge_m)
+        with self._previews_lock:
+            self._previews[serial] = (frame, preview)
+        return preview
+
+    def _live_frame(self, serial: str) -> RGBDFrame | None:
+        """A fresh frame of ``serial``, or, while a capture or another preview holds the cameras, its
+        last frame; PreviewBusyError when it has none yet."""
+        with self._gate.preview(serial) as granted:
+            if granted:
+                for result in self.backend.capture(LIVE_PREVIEW_HEIGHT, PREVIEW_FRAMES, [serial]).results:
+                    if result.error is not None:
+                        raise CaptureFailedError(str(result.error))
+                return self.backend.latest(serial)
+        last = self.backend.latest(serial)
+        if last is None:
+            busy = self._gate.capturing or "another camera's preview"
+            raise PreviewBusyError(f"camera {serial}: {busy} is using the cameras and this camera has no earlier "
+                                   f"frame; try again in {PREVIEW_RETRY_AFTER_S} s", PREVIEW_RETRY_AFTER_S)
+        return last
