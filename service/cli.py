@@ -212,6 +212,37 @@ def _add_tune(commands: argparse._SubParsersAction) -> None:
     parser.set_defaults(handler=_tune)
 
 
+def _serials(text: str | None) -> list[str] | None:
+    return [serial.strip() for serial in text.split(",") if serial.strip()] if text else None
+
+
+def _camera_host(args: argparse.Namespace) -> int:
+    from cameras.camera_host import run_playback_host  # noqa: PLC0415 - keep `booth --help` fast
+
+    return run_playback_host(Path(args.playback), _serials(args.serials), args.domain, args.fps)
+
+
+def _add_camera_host(commands: argparse._SubParsersAction) -> None:
+    parser = commands.add_parser(
+        "camera-host",
+        help="serve RealSense cameras over DDS: a recording set's, or this host's own",
+        description="Serve cameras as live RealSense devices over librealsense's DDS transport, so `booth serve "
+        "--dds-domain N` (or any librealsense client on domain N) finds them as if plugged in. --playback: a "
+        "recording set's cameras, one position at a time in a loop (the first in sorted order; a line on "
+        "standard input names the next, e.g. h02-c1). --devices: this host's USB cameras (or, with "
+        "--source-dds-domain, the cameras of another DDS domain) at the booth's capture profile. Prints "
+        "`ready` once broadcast and `serving POSITION` once a position is served; SIGTERM disconnects.",
+    )
+    source = parser.add_mutually_exclusive_group(required=True)
+    source.add_argument("--playback", metavar="DIR", help="serve this recording set's cameras")
+    parser.add_argument("--serials", metavar="S1,S2,...", help="serve only these cameras (default: all)")
+    parser.add_argument("--domain", metavar="N", type=int, default=0, help="DDS domain to serve on, 0-232 "
+                        "(default: 0)")
+    parser.add_argument("--fps", metavar="F", type=int, help="frames per second (default: booth.toml [capture] fps, "
+                        "else 30)")
+    parser.set_defaults(handler=_camera_host)
+
+
 def _service_command(run: Callable[[argparse.Namespace], int]) -> Callable[[argparse.Namespace], int]:
     """Report the service layer's errors (settings, store, auth) in one line, like the camera errors."""
 
@@ -380,6 +411,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_recalibrate(commands)
     _add_demo(commands)
     _add_backup(commands)
+    _add_camera_host(commands)
     return parser
 
 

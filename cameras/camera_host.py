@@ -1,0 +1,248 @@
+"""``booth camera-host``: serve RealSense cameras over DDS, from a recording set or from this host's devices.
+
+Both modes speak one line protocol on standard output, so a supervisor (or a test) can follow them:
+
+- ``ready`` once every served camera is broadcast (librealsense clients list them about 3 s later);
+- ``serving <position>`` (playback) once the publishing loop serves that position: every frame published
+  after the line is of that position. It follows ``ready``'s first position and each position named on a
+  line of standard input (e.g. ``h02-c1``; blank lines are ignored, end of input changes nothing);
+- ``error <message>`` when a line of input names no position of the set (the host serves on).
+
+Diagnostics go to standard error, each line naming the camera or file. SIGTERM or SIGINT disconnect every
+camera with a DDS disconnect broadcast (clients drop them at once) and end the process with status 0.
+
+A camera with no recording at a position (or whose recording there cannot be read, or was made with
+another resolution) publishes no frames while that position is served, and standard error says so: a
+client then sees a connected camera whose frames time out, never another position's frames.
+"""
+
+from __future__ import annotations
+
+import signal
+import sys
+import threading
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from types import FrameType
+from typing import Any, TextIO
+
+from cameras.camera_host_playback import PlaybackPublisher, Position, PositionFrames, PositionLibrary
+from cameras.camera_host_server import DdsCameraServer, ServedFrame, pyrealdds
+from cameras.dds import DdsError, check_domain, serving_host_name
+from cameras.errors import CameraError, RecordingError
+from cameras.interface import capture_settings
+from cameras.isolation import IsolatedPool
+from cameras.recording_set import open_recording_set
+
+DEFAULT_DOMAIN = 0  # librealsense's own default DDS domain
+MIN_FPS = 1
+MAX_FPS = 300  # the fastest D4xx depth mode
+# 12 devices broadcast at once from one process were discovered as 11; spaced broadcasts all were
+BROADCAST_SPACING_S = 0.25
+READ_WORKERS = 2
+SWITCH_TIMEOUT_S = 30.0  # reading a position takes about a second; a publisher stuck this long has failed
+
+
+def check_fps(fps: object) -> int:
+    """``fps`` as an int in [1, 300]; DdsError naming the value otherwise (DDS profiles carry integer rates)."""
+    if isinstance(fps, bool) or not isinstance(fps, int) or not MIN_FPS <= fps <= MAX_FPS:
+        raise DdsError(f"--fps: {fps!r} is not an integer frame rate in [{MIN_FPS}, {MAX_FPS}]")
+    return fps
+
+
+class HostOutput:
+    """The host's line protocol on standard output and its diagnostics on standard error."""
+
+    def __init__(self, out: TextIO = sys.stdout, err: TextIO = sys.stderr) -> None:
+        self._out = out
+        self._err = err
+        self._lock = threading.Lock()
+
+    def say(self, line: str) -> None:
+        with self._lock:
+            print(line, file=self._out, flush=True)
+
+    def warn(self, message: str) -> None:
+        with self._lock:
+            print(f"camera-host: {message}", file=self._err, flush=True)
+
+
+class Participant:
+    """This process's pyrealdds participant on one domain."""
+
+    def __init__(self, domain: int, role: str) -> None:
+        dds = pyrealdds()
+        self.domain = check_domain(domain, "--domain")
+        self.handle = dds.participant()
+        try:
+            self.handle.init(self.domain, f"booth camera-host {role} @{serving_host_name()}")
+        except RuntimeError as error:
+            raise DdsError(f"DDS domain {self.domain}: cannot join: {error}") from error
+
+
+def broadcast_all(servers: Iterable[DdsCameraServer]) -> None:
+    """Broadcast each server, spaced (see ``BROADCAST_SPACING_S``)."""
+    for index, server in enumerate(servers):
+        if index:
+            threading.Event().wait(BROADCAST_SPACING_S)
+        server.broadcast()
+
+
+def disconnect_all(servers: Iterable[DdsCameraServer], output: HostOutput) -> None:
+    """Broadcast every server's disconnect; a failure is reported and the others still go."""
+    for server in servers:
+        try:
+            server.disconnect()
+        except RuntimeError as error:
+            output.warn(f"camera {server.serial}: disconnect failed: {error}")
+
+
+@dataclass
+class StopSignal:
+    """Set by SIGTERM or SIGINT; the previous handlers are restored by :meth:`restore`."""
+
+    event: threading.Event
+    previous: dict[int, Any]
+
+    @classmethod
+    def install(cls) -> StopSignal:
+        event = threading.Event()
+
+        def handler(_signum: int, _frame: FrameType | None) -> None:
+            event.set()
+
+        previous = {sig: signal.signal(sig, handler) for sig in (signal.SIGTERM, signal.SIGINT)}
+        return cls(event, previous)
+
+    def restore(self) -> None:
+        for sig, handler in self.previous.items():
+            signal.signal(sig, handler)
+
+
+def _read_commands(commands: TextIO, handle: Callable[[str], None], stop: threading.Event) -> None:
+    for line in commands:
+        if stop.is_set():
+            return
+        if line.strip():
+            handle(line.strip())
+
+
+class PlaybackHost:
+    """Serves the cameras of a recording set over DDS, one position at a time (see the module docstring)."""
+
+    def __init__(self, root: Path, serials: Sequence[str] | None, domain: int, fps: int | None,
+                 output: HostOutput, pool: IsolatedPool) -> None:
+        self.recordings = open_recording_set(Path(root))
+        booth = self.recordings.booth
+        chosen = list(dict.fromkeys(serials)) if serials else list(booth.serials)
+        unknown = [serial for serial in chosen if serial not in booth.serials]
+        if unknown:
+            raise RecordingError(f"{self.recordings.root}: camera {unknown[0]} is not in booth.toml "
+                                 f"(cameras: {', '.join(booth.serials)})")
+        self.fps = check_fps(fps if fps is not None else capture_settings(booth).profile.fps)
+        self.domain = check_domain(domain, "--domain")
+        self.output = output
+        self.library = PositionLibrary(self.recordings, chosen, self.fps, pool)
+        self.servers: dict[str, DdsCameraServer] = {}
+        self.publisher: PlaybackPublisher | None = None
+        self.current: str | None = None
+        self._switch_lock = threading.Lock()
+
+    def _publish(self, serial: str, frame: ServedFrame) -> None:
+        self.servers[serial].publish(frame)
+
+    def _report(self, name: str, position: Position) -> None:
+        for serial, frames in position.items():
+            if not isinstance(frames, PositionFrames):
+                self.output.warn(f"camera {serial} sends no frames at {name}: {frames}")
+
+    def start(self) -> None:
+        """Read the first position, describe and broadcast the cameras, and start publishing."""
+        cameras = self.library.describe()
+        first = self.library.names[0]
+        position = self.library.get(first)
+        participant = Participant(self.domain, "playback")
+        self._participant = participant  # the servers live on it
+        self.servers = {serial: DdsCameraServer(participant.handle, camera) for serial, camera in cameras.items()}
+        self._warn_slow_images()
+        self.publisher = PlaybackPublisher(list(self.servers), self.fps, self._publish)
+        self.publisher.start(position)
+        self.current = first
+        self._report(first, position)
+        self.output.say(f"serving {first}")
+        self._prefetch_after(first)
+        broadcast_all(self.servers.values())
+        self.output.say("ready")
+
+    def _warn_slow_images(self) -> None:
+        slow = [serial for serial, server in self.servers.items() if not server.fast_images]
+        if slow:
+            self.output.warn(f"pyrealdds does not expose its image buffers: images are converted the slow way "
+                             f"(10-30 ms per 848x480 image) for cameras {', '.join(slow)}")
+
+    def _prefetch_after(self, name: str) -> None:
+        following = self.library.next_after(name)
+        if following is not None:
+            self.library.prefetch(following)
+
+    def switch(self, name: str) -> None:
+        """Serve position ``name``; says ``serving <name>`` once it is served or ``error ...`` if unknown."""
+        assert self.publisher is not None
+        with self._switch_lock:
+            try:
+                position = self.library.get(name)
+            except RecordingError as error:
+                self.output.say(f"error {error}")
+                return
+            self._report(name, position)
+            if not self.publisher.switch(position, SWITCH_TIMEOUT_S):
+                raise CameraError(f"the publishing loop stopped: {self.publisher.error!r}")
+            self.current = name
+            self.output.say(f"serving {name}")
+            self._prefetch_after(name)
+
+    def stop(self) -> None:
+        if self.publisher is not None:
+            self.publisher.stop()
+        disconnect_all(self.servers.values(), self.output)
+        self.library.close()
+
+
+def run_playback_host(root: Path, serials: Sequence[str] | None = None, domain: int = DEFAULT_DOMAIN,
+                      fps: int | None = None, commands: TextIO = sys.stdin, output: HostOutput | None = None) -> int:
+    """Run ``booth camera-host --playback ROOT`` until SIGTERM or SIGINT (see the module docstring).
+
+    Bad input (no such folder, no positions, an unknown serial, a first recording that cannot be read, a
+    bad domain or rate) raises a CameraError naming it before anything is broadcast.
+    """
+    output = output or HostOutput()
+    stop = StopSignal.install()
+    pool = IsolatedPool(READ_WORKERS)
+    host = None
+    try:
+        host = PlaybackHost(root, serials, domain, fps, output, pool)
+        host.start()
+        failure: list[BaseException] = []
+
+        def handle(line: str) -> None:
+            try:
+                host.switch(line)
+            except CameraError as error:
+                failure.append(error)
+                stop.event.set()
+
+        reader = threading.Thread(target=_read_commands, args=(commands, handle, stop.event),
+                                  name="camera-host-commands", daemon=True)
+        reader.start()
+        while not stop.event.wait(0.5):
+            if host.publisher is not None and host.publisher.error is not None:
+                raise CameraError(f"the publishing loop stopped: {host.publisher.error!r}")
+        if failure:
+            raise failure[0]
+        return 0
+    finally:
+        if host is not None:
+            host.stop()
+        pool.shutdown(wait=False)
+        stop.restore()
