@@ -13,6 +13,7 @@ from dataclasses import dataclass
 from enum import IntEnum
 from functools import lru_cache
 
+import cv2
 import numpy as np
 from scipy.spatial.transform import Rotation
 
@@ -57,6 +58,29 @@ TOWEL_HEIGHT_M = (0.9, 1.4)  # centre height
 MARKER_SEED = 2024
 MARKER_LINES_PER_FACE = 3
 MARKER_LINE_HALF_WIDTH_M = 0.0025
+
+
+@dataclass(frozen=True, slots=True)
+class CameraModelSpec:
+    """What a RealSense model fixes for the virtual booth: name, serial prefix, stereo baseline (m)."""
+
+    name: str
+    serial_prefix: str
+    stereo_baseline_m: float
+
+
+CAMERA_MODELS = {
+    "D415": CameraModelSpec(DEVICE_NAME, SERIAL_PREFIX, 0.055),
+    "D435": CameraModelSpec("Intel RealSense D435", "72861207", 0.050),  # prefix as the real D435 fixture's
+}
+# Each depth-error shape draws from its own random stream per camera (seed, stream, row, col), so
+# switching one on changes neither the booth's other draws nor the other shapes' draws.
+DEPTH_ERROR_STREAM = 15
+DISPARITY_STREAM, TILT_STREAM, RIPPLE_STREAM, BOWL_STREAM, PATTERN_STREAM = range(5)
+DISPARITY_MIN_SHARE = 0.5  # a disparity offset's magnitude is drawn in [share, 1] x its amplitude
+# autocorrelation of white noise blurred with a Gaussian of std s is a Gaussian of std s sqrt(2),
+# whose full width at half maximum is 2 sqrt(2 ln 2) sqrt(2) s
+PATTERN_FWHM_PER_SIGMA = 2 * np.sqrt(2 * np.log(2)) * np.sqrt(2)
 
 
 class Material(IntEnum):
@@ -113,14 +137,126 @@ class Cylinder:
 Primitive = Box | Cylinder
 
 
+@dataclass(frozen=True, slots=True)
+class CameraDepthError:
+    """One camera's draw of the depth-error shapes of ``scenario.DepthError`` (all zero: none).
+
+    Pixel coordinates (u, v) are depth-image columns and rows. The fields, each zero-mean over the
+    image, add up to a relative error ``e(u, v)``; recorded depth is
+    ``bias x (1 + smooth + e) x f B / (f B / z + disparity_offset_px)``:
+
+    - tilt: ``tilt_per_px . ((u, v) - image centre)``;
+    - ripple: ``ripple_amplitude x (sin(k . (u, v) + phase) - ripple_mean)``, k in rad/px;
+    - bowl: ``bowl_per_px2 x (|(u, v) - bowl_centre_px|^2 - bowl_mean_px2)``;
+    - pattern: ``pattern_rms x`` the unit-RMS ``fixed_pattern(pattern_seed, pattern_blob_px, W, H)``.
+    """
+
+    disparity_offset_px: float = 0.0
+    focal_baseline_px_m: float = 1.0  # f B: disparity (px) x depth (m)
+    tilt_per_px: tuple[float, float] = (0.0, 0.0)
+    image_centre_px: tuple[float, float] = (0.0, 0.0)
+    ripple_amplitude: float = 0.0
+    ripple_wavevector_rad_per_px: tuple[float, float] = (0.0, 0.0)
+    ripple_phase_rad: float = 0.0
+    ripple_mean: float = 0.0
+    bowl_per_px2: float = 0.0
+    bowl_centre_px: tuple[float, float] = (0.0, 0.0)
+    bowl_mean_px2: float = 0.0
+    pattern_rms: float = 0.0
+    pattern_blob_px: float = 0.0
+    pattern_seed: int = 0
+    image_size_px: tuple[int, int] = (0, 0)  # (W, H) the pattern is defined on
+
+    @property
+    def has_field(self) -> bool:
+        """Whether any field (tilt, ripple, bowl, pattern) is on."""
+        return any((any(self.tilt_per_px), self.ripple_amplitude, self.bowl_per_px2, self.pattern_rms))
+
+    def field(self, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """Relative error e (broadcast shape of u, v) of the fields at pixel coordinates.
+
+        The pattern is defined at pixel centres and interpolated bilinearly in between."""
+        u, v = np.asarray(u, dtype=np.float64), np.asarray(v, dtype=np.float64)
+        total = np.zeros(np.broadcast_shapes(u.shape, v.shape))
+        du, dv = u - self.image_centre_px[0], v - self.image_centre_px[1]
+        if any(self.tilt_per_px):
+            total = total + self.tilt_per_px[0] * du + self.tilt_per_px[1] * dv
+        if self.ripple_amplitude:
+            k_u, k_v = self.ripple_wavevector_rad_per_px
+            wave = np.sin(k_u * u + k_v * v + self.ripple_phase_rad)
+            total = total + self.ripple_amplitude * (wave - self.ripple_mean)
+        if self.bowl_per_px2:
+            squared = (u - self.bowl_centre_px[0]) ** 2 + (v - self.bowl_centre_px[1]) ** 2
+            total = total + self.bowl_per_px2 * (squared - self.bowl_mean_px2)
+        if self.pattern_rms:
+            pattern = fixed_pattern(self.pattern_seed, self.pattern_blob_px, *self.image_size_px)
+            total = total + self.pattern_rms * _bilinear(pattern, *np.broadcast_arrays(u, v))
+        return total
+
+    def disparity_shifted_m(self, depth_m: np.ndarray) -> np.ndarray:
+        """Depth (same shape, same dtype) after the disparity offset: ``z / (1 + d z / (f B))``."""
+        if not self.disparity_offset_px:
+            return depth_m
+        ratio = self.disparity_offset_px / self.focal_baseline_px_m
+        return depth_m / (1 + ratio * depth_m)
+
+    def to_dict(self) -> dict[str, object]:
+        """Plain-JSON description (ground truth)."""
+        return {
+            "disparity_offset_px": self.disparity_offset_px,
+            "focal_baseline_px_m": self.focal_baseline_px_m,
+            "tilt_per_px": list(self.tilt_per_px),
+            "image_centre_px": list(self.image_centre_px),
+            "ripple_amplitude": self.ripple_amplitude,
+            "ripple_wavevector_rad_per_px": list(self.ripple_wavevector_rad_per_px),
+            "ripple_phase_rad": self.ripple_phase_rad,
+            "ripple_mean": self.ripple_mean,
+            "bowl_per_px2": self.bowl_per_px2,
+            "bowl_centre_px": list(self.bowl_centre_px),
+            "bowl_mean_px2": self.bowl_mean_px2,
+            "pattern_rms": self.pattern_rms,
+            "pattern_blob_px": self.pattern_blob_px,
+            "pattern_seed": self.pattern_seed,
+            "image_size_px": list(self.image_size_px),
+        }
+
+
+@lru_cache(maxsize=32)
+def fixed_pattern(seed: int, blob_px: float, width: int, height: int) -> np.ndarray:
+    """A camera's fixed depth pattern (H, W) float64, zero mean and unit RMS over the image:
+    white noise blurred so its autocorrelation is ``blob_px`` wide at half maximum. Read-only."""
+    noise = np.random.default_rng(seed).standard_normal((height, width))
+    sigma = blob_px / PATTERN_FWHM_PER_SIGMA
+    pattern = cv2.GaussianBlur(noise, (0, 0), sigmaX=sigma, sigmaY=sigma, borderType=cv2.BORDER_REFLECT)
+    pattern -= pattern.mean()
+    pattern /= np.sqrt(np.mean(pattern**2))
+    pattern.setflags(write=False)
+    return pattern
+
+
+def _bilinear(image: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Bilinear samples of image (H, W) at pixel coordinates u (columns), v (rows), clamped to it."""
+    height, width = image.shape
+    u = np.clip(u, 0, width - 1)
+    v = np.clip(v, 0, height - 1)
+    u0 = np.minimum(np.floor(u).astype(np.intp), width - 2)
+    v0 = np.minimum(np.floor(v).astype(np.intp), height - 2)
+    fu, fv = u - u0, v - v0
+    top = image[v0, u0] * (1 - fu) + image[v0, u0 + 1] * fu
+    bottom = image[v0 + 1, u0] * (1 - fu) + image[v0 + 1, u0 + 1] * fu
+    return top * (1 - fv) + bottom * fv
+
+
 @dataclass(frozen=True, slots=True, eq=False)
 class VirtualCamera:
     """One virtual D415 with its true pose, calibration and faults.
 
     ``world_from_depth`` (4, 4) is the true pose; ``color_from_depth`` (4, 4) maps depth-frame to
-    colour-frame points. Recorded depth = true depth x ``depth_scale_bias`` x (1 + smooth error),
-    the smooth error being ``sum c[i][j] cos(i pi u/(W-1)) cos(j pi v/(H-1))`` over depth pixels
-    (u, v) with ``smooth_error_coeffs`` c (zero mean over the image). ``color_gain`` multiplies R, G, B.
+    colour-frame points. Recorded depth = true depth x ``depth_scale_bias`` x (1 + smooth error
+    + the fields of ``depth_error``), after ``depth_error``'s disparity offset; the smooth error is
+    ``sum c[i][j] cos(i pi u/(W-1)) cos(j pi v/(H-1))`` over depth pixels (u, v) with
+    ``smooth_error_coeffs`` c (zero mean over the image). ``color_gain`` multiplies R, G, B.
+    ``stereo_baseline_m``: the distance between the two imagers (the left one is the depth origin).
     """
 
     serial: str
@@ -134,6 +270,8 @@ class VirtualCamera:
     depth_scale_bias: float
     smooth_error_coeffs: tuple[tuple[float, ...], ...]
     color_gain: tuple[float, float, float]
+    stereo_baseline_m: float = CAMERA_MODELS["D415"].stereo_baseline_m
+    depth_error: CameraDepthError = CameraDepthError()
 
     @property
     def world_from_color(self) -> np.ndarray:
@@ -146,6 +284,20 @@ class VirtualCamera:
         u = pixels[:, 0] / (self.depth_intrinsics.width - 1)
         v = pixels[:, 1] / (self.depth_intrinsics.height - 1)
         return smooth_error_field(self.smooth_error_coeffs, u, v)
+
+    def depth_error_factor(self, pixels: np.ndarray) -> np.ndarray:
+        """Recorded / disparity-shifted depth (N,) at depth pixels (N, 2) (column, row): the scale
+        bias times (1 + smooth error + the other fields)."""
+        pixels = np.asarray(pixels, dtype=np.float64).reshape(-1, 2)
+        return self.depth_scale_bias * (
+            1 + self.smooth_error(pixels) + self.depth_error.field(pixels[:, 0], pixels[:, 1])
+        )
+
+    def recorded_depth_m(self, true_depth_m: np.ndarray, pixels: np.ndarray) -> np.ndarray:
+        """The depth (N,) metres this camera records, without noise, for true z-depths (N,) at
+        depth pixels (N, 2): every fixed fault (disparity offset, scale bias, fields) applied."""
+        true_depth_m = np.asarray(true_depth_m, dtype=np.float64)
+        return self.depth_error.disparity_shifted_m(true_depth_m) * self.depth_error_factor(pixels)
 
 
 def smooth_error_field(coeffs: tuple[tuple[float, ...], ...], u: np.ndarray, v: np.ndarray) -> np.ndarray:
@@ -276,6 +428,12 @@ class VirtualBooth:
                 "model": "sum c[i][j] cos(i pi u/(W-1)) cos(j pi v/(H-1)), relative, depth pixels",
                 "coeffs": {c.serial: [list(r) for r in c.smooth_error_coeffs] for c in self.cameras},
             },
+            "depth_error": {
+                "model": "recorded z = bias (1 + smooth + e(u, v)) f B / (f B / z + d); "
+                "see cameras.virtual_booth.layout.CameraDepthError",
+                "stereo_baseline_m": {c.serial: c.stereo_baseline_m for c in self.cameras},
+                "cameras": {c.serial: c.depth_error.to_dict() for c in self.cameras},
+            },
             "missing": {p.name: sorted(p.missing_serials) for p in self.positions if p.missing_serials},
             "three_face_views": {
                 p.name: [s for s in serials if self.sees_three_faces(s, p.name)] for p in self.positions
@@ -300,7 +458,7 @@ def build_booth(scenario: Scenario, seed: int) -> VirtualBooth:
     cube positions and clutter. The same seed always gives the same booth."""
     rng = np.random.default_rng(seed)
     cameras = tuple(
-        _build_camera(scenario, row, col, rng)
+        _build_camera(scenario, seed, row, col, rng)
         for row in range(1, scenario.rows + 1)
         for col in range(1, scenario.cameras_per_row + 1)
     )
@@ -315,8 +473,9 @@ def pillar_xy(scenario: Scenario, col: int) -> np.ndarray:
     return np.array(signs, dtype=np.float64) * np.asarray(scenario.booth_size_m) / 2
 
 
-def _build_camera(scenario: Scenario, row: int, col: int, rng: np.random.Generator) -> VirtualCamera:
-    serial = f"{SERIAL_PREFIX}{row:02d}{col:02d}"
+def _build_camera(scenario: Scenario, seed: int, row: int, col: int, rng: np.random.Generator) -> VirtualCamera:
+    model = CAMERA_MODELS[scenario.camera_model]
+    serial = f"{model.serial_prefix}{row:02d}{col:02d}"
     world_from_depth = _camera_pose(scenario, row, col, rng)
     depth = scenario.depth
     depth_intrinsics = _intrinsics(depth.width, depth.height, depth.hfov_deg, Distortion.NONE, (0.0,) * 5, rng)
@@ -327,7 +486,7 @@ def _build_camera(scenario: Scenario, row: int, col: int, rng: np.random.Generat
         serial=serial,
         row=row,
         col=col,
-        device=DeviceInfo(serial=serial, name=DEVICE_NAME),
+        device=DeviceInfo(serial=serial, name=model.name),
         world_from_depth=world_from_depth,
         depth_intrinsics=depth_intrinsics,
         color_intrinsics=color_intrinsics,
@@ -335,7 +494,67 @@ def _build_camera(scenario: Scenario, row: int, col: int, rng: np.random.Generat
         depth_scale_bias=float(1 + rng.uniform(-1, 1) * noise.depth_scale_bias_max),
         smooth_error_coeffs=_smooth_error_coeffs(noise.smooth_error_rms, rng),
         color_gain=_color_gain(noise.color_gain_max, rng),
+        stereo_baseline_m=model.stereo_baseline_m,
+        depth_error=_draw_depth_error(scenario, depth_intrinsics, model.stereo_baseline_m, (seed, row, col)),
     )
+
+
+def _draw_depth_error(
+    scenario: Scenario, intrinsics: Intrinsics, baseline_m: float, key: tuple[int, int, int]
+) -> CameraDepthError:
+    """One camera's draw of the scenario's depth-error shapes, each from its own random stream."""
+    shapes = scenario.depth_error
+    seed, row, col = key
+
+    def stream(index: int) -> np.random.Generator:
+        return np.random.default_rng([seed, DEPTH_ERROR_STREAM, index, row, col])
+
+    width, height = intrinsics.width, intrinsics.height
+    u, v = np.meshgrid(np.arange(width, dtype=np.float64), np.arange(height, dtype=np.float64))
+    centre = ((width - 1) / 2, (height - 1) / 2)
+    values: dict[str, object] = {
+        "focal_baseline_px_m": intrinsics.fx * baseline_m,
+        "image_centre_px": centre,
+        "image_size_px": (width, height),
+    }
+    if shapes.disparity_offset_px:
+        draw = stream(DISPARITY_STREAM)
+        magnitude = shapes.disparity_offset_px * draw.uniform(DISPARITY_MIN_SHARE, 1.0)
+        values["disparity_offset_px"] = float(magnitude * draw.choice([-1.0, 1.0]))
+    if shapes.tilt_rms:
+        angle = stream(TILT_STREAM).uniform(0, 2 * np.pi)
+        along = (u - centre[0]) * np.cos(angle) + (v - centre[1]) * np.sin(angle)
+        gain = shapes.tilt_rms / np.sqrt(np.mean(along**2))
+        values["tilt_per_px"] = (float(gain * np.cos(angle)), float(gain * np.sin(angle)))
+    if shapes.ripple_rms:
+        draw = stream(RIPPLE_STREAM)
+        angle, cycles = draw.uniform(0, 2 * np.pi), draw.uniform(*shapes.ripple_cycles)
+        phase = draw.uniform(0, 2 * np.pi)
+        extent_px = width * abs(np.cos(angle)) + height * abs(np.sin(angle))  # the image's extent along the ripple
+        wavenumber = 2 * np.pi * cycles / extent_px
+        wave = np.sin(wavenumber * (np.cos(angle) * u + np.sin(angle) * v) + phase)
+        values["ripple_wavevector_rad_per_px"] = (float(wavenumber * np.cos(angle)), float(wavenumber * np.sin(angle)))
+        values["ripple_phase_rad"] = float(phase)
+        values["ripple_mean"] = float(wave.mean())
+        values["ripple_amplitude"] = float(shapes.ripple_rms / wave.std())
+    if shapes.bowl_rms:
+        draw = stream(BOWL_STREAM)
+        offset = shapes.bowl_centre_offset * width * np.sqrt(draw.uniform()) * np.array(_unit_circle(draw))
+        bowl_centre = (float(intrinsics.ppx + offset[0]), float(intrinsics.ppy + offset[1]))
+        squared = (u - bowl_centre[0]) ** 2 + (v - bowl_centre[1]) ** 2
+        values["bowl_centre_px"] = bowl_centre
+        values["bowl_mean_px2"] = float(squared.mean())
+        values["bowl_per_px2"] = float(draw.choice([-1.0, 1.0]) * shapes.bowl_rms / squared.std())
+    if shapes.pattern_rms:
+        values["pattern_rms"] = shapes.pattern_rms
+        values["pattern_blob_px"] = shapes.pattern_blob_px
+        values["pattern_seed"] = int(stream(PATTERN_STREAM).integers(0, 2**31))
+    return CameraDepthError(**values)  # type: ignore[arg-type]
+
+
+def _unit_circle(rng: np.random.Generator) -> tuple[float, float]:
+    angle = rng.uniform(0, 2 * np.pi)
+    return float(np.cos(angle)), float(np.sin(angle))
 
 
 def _color_gain(gain_max: float, rng: np.random.Generator) -> tuple[float, float, float]:

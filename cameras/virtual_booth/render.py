@@ -22,6 +22,7 @@ from cameras.recording import Recording, StreamFrames
 from cameras.virtual_booth.layout import (
     MARKER_LINE_HALF_WIDTH_M,
     Box,
+    CameraDepthError,
     Cylinder,
     Material,
     Primitive,
@@ -39,7 +40,8 @@ VIEW_CONE_MARGIN_RAD = 0.02  # slack when culling primitives outside a camera's 
 RAY_GRID_STEP_PX = 8  # spacing of the exactly undistorted rays that colour rays interpolate
 DEPTH_MAX_UNITS = np.iinfo(np.uint16).max
 # D4xx stereo: the depth origin is the left imager; the right one sits a baseline away along +x,
-# so the left-most columns (u < fx * baseline / z) have no match and read zero.
+# so the left-most columns (u < fx * baseline / z) have no match and read zero. (The D415's
+# baseline; each camera carries its model's own.)
 STEREO_BASELINE_M = 0.055
 FLYING_JUMP_M = 0.04  # a 3x3 depth range above this marks a discontinuity (mixed pixels)
 SALT_HOLE_SHARE = 0.1  # share of the holes that are isolated pixels rather than blobs
@@ -468,7 +470,7 @@ def _noise_table(sigma_levels: float) -> np.ndarray:
 class _DepthModel:
     """Everything about one camera's depth at one position that does not change between frames."""
 
-    biased_m: np.ndarray  # (H, W) float32: true depth x scale bias x (1 + smooth error)
+    biased_m: np.ndarray  # (H, W) float32: disparity-shifted true depth x scale bias x (1 + fields)
     sigma_m: np.ndarray  # (H, W) float32 noise std
     invalid: np.ndarray  # (H, W) bool: no stereo match (left band) or no surface
     edge_rows: np.ndarray  # flat indices of depth-discontinuity pixels
@@ -484,10 +486,12 @@ class _DepthModel:
         noise, intrinsics = booth.scenario.noise, camera.depth_intrinsics
         no_surface = ~np.isfinite(true_m)
         true_m = np.where(no_surface, 0.0, true_m)
-        factor = _depth_error_factor(camera.smooth_error_coeffs, camera.depth_scale_bias, intrinsics)
-        biased = true_m * factor
+        factor = _depth_error_factor(
+            camera.smooth_error_coeffs, camera.depth_scale_bias, intrinsics, camera.depth_error
+        )
+        biased = camera.depth_error.disparity_shifted_m(true_m) * factor
         with np.errstate(divide="ignore"):
-            band_px = np.where(true_m > 0, intrinsics.fx * STEREO_BASELINE_M / true_m, np.inf)
+            band_px = np.where(true_m > 0, intrinsics.fx * camera.stereo_baseline_m / true_m, np.inf)
         invalid = no_surface | (np.arange(intrinsics.width)[None, :] < band_px)
         high = cv2.dilate(biased, np.ones((3, 3), np.uint8))
         low = cv2.erode(biased, np.ones((3, 3), np.uint8))
@@ -534,11 +538,18 @@ class _DepthModel:
 
 
 @lru_cache(maxsize=16)
-def _depth_error_factor(coeffs: tuple[tuple[float, ...], ...], bias: float, intrinsics: Intrinsics) -> np.ndarray:
-    """Recorded / true depth (H, W) float32: scale bias x (1 + smooth error); fixed per camera."""
+def _depth_error_factor(
+    coeffs: tuple[tuple[float, ...], ...], bias: float, intrinsics: Intrinsics, shapes: CameraDepthError
+) -> np.ndarray:
+    """Recorded / disparity-shifted depth (H, W) float32: scale bias x (1 + smooth error + the
+    other fields); fixed per camera."""
     u = np.arange(intrinsics.width) / (intrinsics.width - 1)
     v = np.arange(intrinsics.height) / (intrinsics.height - 1)
-    factor = (bias * (1 + smooth_error_field(coeffs, u[None, :], v[:, None]))).astype(np.float32)
+    field = smooth_error_field(coeffs, u[None, :], v[:, None])
+    if shapes.has_field:  # (without, the sum is left alone: off renders bit-identical to before)
+        columns, rows = np.arange(intrinsics.width, dtype=np.float64), np.arange(intrinsics.height, dtype=np.float64)
+        field = field + shapes.field(columns[None, :], rows[:, None])
+    factor = (bias * (1 + field)).astype(np.float32)
     factor.setflags(write=False)
     return factor
 

@@ -21,6 +21,7 @@ from cameras.errors import ScenarioError
 SCENARIO_DIR = Path(__file__).parent / "scenarios"
 SCENARIO_SUFFIXES = (".toml", ".json")
 PILLARS = 4  # the booth has one pillar per floor corner and one camera per pillar in each row
+CameraModel = Literal["D415", "D435"]
 MAX_BASE_DEPTH = 8  # ``base`` chains longer than this are surely a cycle
 
 
@@ -78,6 +79,37 @@ class Noise:
 
 
 @dataclass(frozen=True, slots=True)
+class DepthError:
+    """Depth-error shapes beyond the scale bias and the smooth cosine field of ``Noise`` (which is
+    the renderer's own shape). Each is a physical fault of a D4xx, drawn per camera from its
+    amplitude; all are off (0) by default. Amplitudes of the fields are the RMS over the depth
+    image of the relative error (0.001 = 0.1 % of depth, the order of a D4xx's non-flatness);
+    each field has zero mean over the image (its mean is the scale bias, kept apart).
+
+    ``disparity_offset_px``: a stereo disparity offset ``d`` per camera, magnitude drawn in
+    ``[a/2, a]`` px with a random sign: recorded ``z' = f B / (f B / z + d)`` with ``f`` the
+    depth focal length (px) and ``B`` the baseline, so the error grows as ``z^2`` (what the SDK's
+    Tare calibration fixes; real units are off by 0.02-0.1 px). ``tilt_rms``: a plane of depth
+    factor across the image in a random direction (a tilted imager or a warped baseline).
+    ``ripple_rms``: a sinusoid across the image, ``ripple_cycles`` (min, max) cycles over the
+    image's extent in a random direction, random phase. ``bowl_rms``: a factor growing with the
+    squared distance from a centre up to ``bowl_centre_offset`` x image width from the principal
+    point (random sign: bowl or dome; lens/imager curvature). ``pattern_rms``: a fixed
+    per-camera pattern, smoothed white noise whose autocorrelation is ``pattern_blob_px`` wide
+    at half maximum (blobs that size; the projector pattern and matching artefacts).
+    """
+
+    disparity_offset_px: float = 0.0
+    tilt_rms: float = 0.0
+    ripple_rms: float = 0.0
+    ripple_cycles: tuple[float, float] = (2.0, 4.0)
+    bowl_rms: float = 0.0
+    bowl_centre_offset: float = 0.25
+    pattern_rms: float = 0.0
+    pattern_blob_px: float = 15.0
+
+
+@dataclass(frozen=True, slots=True)
 class Perturbation:
     """How far each camera's mount is off its nominal pose: up to ``position_m`` per axis and a
     rotation of up to ``angle_deg`` about a random axis."""
@@ -128,11 +160,14 @@ class Scenario:
     """A complete virtual booth: layout, streams, faults and cube protocol. Metres and degrees.
 
     ``row_heights_m`` gives the camera height of each row, top row first; ``booth_size_m`` is the
-    (x, y) floor size between the pillars' centres.
+    (x, y) floor size between the pillars' centres. ``camera_model`` sets the device name, serial
+    prefix and stereo baseline (D415 55 mm, D435 50 mm); the streams' sizes and fields of view are
+    set in ``depth`` and ``color``.
     """
 
     name: str
     description: str
+    camera_model: CameraModel
     rows: int
     cameras_per_row: int
     row_heights_m: tuple[float, ...]
@@ -145,6 +180,7 @@ class Scenario:
     cube: Cube
     tripod: Tripod
     hard: HardExtras
+    depth_error: DepthError = DepthError()
 
     @property
     def positions_count(self) -> int:
@@ -197,6 +233,24 @@ class _NoiseModel(_Strict):
     color_gain_max: float = Field(ge=0, lt=0.5)
 
 
+class _DepthErrorModel(_Strict):
+    disparity_offset_px: float = Field(default=0.0, ge=0, le=1)
+    tilt_rms: float = Field(default=0.0, ge=0, lt=0.05)
+    ripple_rms: float = Field(default=0.0, ge=0, lt=0.05)
+    ripple_cycles: tuple[float, float] = (2.0, 4.0)
+    bowl_rms: float = Field(default=0.0, ge=0, lt=0.05)
+    bowl_centre_offset: float = Field(default=0.25, ge=0, le=0.5)
+    pattern_rms: float = Field(default=0.0, ge=0, lt=0.05)
+    pattern_blob_px: float = Field(default=15.0, ge=2, le=200)
+
+    @field_validator("ripple_cycles")
+    @classmethod
+    def _cycles(cls, cycles: tuple[float, float]) -> tuple[float, float]:
+        if not 0 < cycles[0] <= cycles[1] <= 50:
+            raise ValueError("must be (min, max) with 0 < min <= max <= 50")
+        return cycles
+
+
 class _PerturbationModel(_Strict):
     position_m: float = Field(ge=0, lt=0.2)
     angle_deg: float = Field(ge=0, lt=15)
@@ -236,6 +290,7 @@ class _HardModel(_Strict):
 class _ScenarioModel(_Strict):
     name: str = Field(min_length=1)
     description: str = ""
+    camera_model: CameraModel = "D415"
     rows: int = Field(gt=0, lt=10)
     cameras_per_row: int
     row_heights_m: tuple[float, ...]
@@ -248,6 +303,7 @@ class _ScenarioModel(_Strict):
     cube: _CubeModel
     tripod: _TripodModel
     hard: _HardModel = _HardModel()
+    depth_error: _DepthErrorModel = _DepthErrorModel()
 
     @field_validator("cameras_per_row")
     @classmethod
@@ -381,6 +437,7 @@ def _to_scenario(model: _ScenarioModel) -> Scenario:
     return Scenario(
         name=model.name,
         description=model.description,
+        camera_model=model.camera_model,
         rows=model.rows,
         cameras_per_row=model.cameras_per_row,
         row_heights_m=tuple(model.row_heights_m),
@@ -401,4 +458,5 @@ def _to_scenario(model: _ScenarioModel) -> Scenario:
         cube=Cube(**model.cube.model_dump()),
         tripod=Tripod(**model.tripod.model_dump()),
         hard=HardExtras(**model.hard.model_dump()),
+        depth_error=DepthError(**model.depth_error.model_dump()),
     )

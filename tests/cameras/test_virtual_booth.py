@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import time
 from pathlib import Path
@@ -27,8 +28,9 @@ from cameras.virtual_booth import (
     render_true_depth_image_m,
     render_true_depth_m,
 )
-from cameras.virtual_booth.layout import face_cosines, smooth_error_field
+from cameras.virtual_booth.layout import face_cosines, fixed_pattern, smooth_error_field
 from cameras.virtual_booth.render import STEREO_BASELINE_M
+from cameras.virtual_booth.scenario import DepthError, Scenario
 
 SEED = 7
 TRUTH_TOLERANCE_M = 1e-6
@@ -61,7 +63,9 @@ def hard() -> VirtualBooth:
 
 
 def test_bundled_scenarios_load() -> None:
-    assert available_scenarios() == ("hard", "quick", "standard")
+    assert {"hard", "quick", "standard", "depth_shapes"} <= set(available_scenarios())
+    for name in available_scenarios():
+        assert load_scenario(name).name == name
     standard = load_scenario("standard")
     assert (standard.rows, standard.cameras_per_row) == (3, 4)
     assert (standard.depth.width, standard.depth.height, standard.frames_per_position) == (848, 480, 3)
@@ -75,7 +79,7 @@ def test_bundled_scenarios_load() -> None:
 
 
 def test_unknown_scenario_lists_available() -> None:
-    with pytest.raises(ScenarioError, match=r"unknown scenario 'nope'.*hard, quick, standard"):
+    with pytest.raises(ScenarioError, match=r"unknown scenario 'nope'.*depth_shapes, hard, quick, standard"):
         load_scenario("nope")
 
 
@@ -379,3 +383,210 @@ def test_a_moved_camera_moves_alone_with_its_housing() -> None:
     shift = housings[serial].world_from_box[:3, 3] - before[serial].world_from_box[:3, 3]
     assert np.linalg.norm(shift) == pytest.approx(0.01, abs=1e-9)
     assert [p.name for p in moved.positions] == [p.name for p in booth.positions]
+
+
+# --------------------------------------------------------------------------------------------
+# Depth-error shapes
+
+# SHA-256 of the depth and colour images of a few renders made by the renderer before the
+# depth-error shapes and colour effects existed (commit d554358), with numpy 2.4.6 and OpenCV
+# 5.1.0: with every new field off, a booth must render bit-identical to it.
+RENDERS_BEFORE_SHAPES = {
+    "quick": "1c2f8a73649a83c90d77d7b6304be5754db7538177b7efb8a0bb7a403c937f77",
+    "hard": "0ae668056de55a9936d03c8b128e6c143c2356a1454eb252d96a9965acbf2988",
+}
+DIGEST_VERSIONS = ("2.4.6", "5.1.0")
+DIGEST_RENDERS = {
+    "quick": (("213622070101", "213622070203"), ("h01-c1", "h03-c2")),
+    "hard": (("213622070304",), ("h02-c1",)),
+}
+SHAPE_RMS = 0.001
+FIELD_SHAPES = ("tilt_rms", "ripple_rms", "bowl_rms", "pattern_rms")
+FINE_UNITS_M = 0.0001  # 0.1 mm depth units: quantisation far below the shapes' errors
+
+
+def _render_digest(name: str) -> str:
+    booth = build_booth(load_scenario(name), SEED)
+    digest = hashlib.sha256()
+    serials, positions = DIGEST_RENDERS[name]
+    for serial in serials:
+        for position in positions:
+            recording = render_recording(booth, serial, position, np.random.default_rng([SEED, 5]))
+            assert recording.color is not None
+            for image in (*recording.depth.images, *recording.color.images):
+                digest.update(image.tobytes())
+    return digest.hexdigest()
+
+
+@pytest.mark.parametrize("name", sorted(RENDERS_BEFORE_SHAPES))
+def test_every_new_field_off_renders_bit_identical_to_before(name: str) -> None:
+    if (np.__version__, cv2.__version__) != DIGEST_VERSIONS:
+        pytest.skip(f"digests recorded with numpy/OpenCV {DIGEST_VERSIONS}, found {np.__version__}/{cv2.__version__}")
+    assert _render_digest(name) == RENDERS_BEFORE_SHAPES[name]
+
+
+def _faultless(scenario: Scenario, **shapes: float) -> Scenario:
+    """The scenario without noise, holes, flying pixels, scale bias or smooth field, in 0.1 mm
+    units, with only the given depth-error shapes."""
+    noise = dataclasses.replace(
+        scenario.noise, depth_sigma_at_1m_m=0.0, hole_fraction=0.0, flying_pixel_fraction=0.0,
+        smooth_error_rms=0.0, depth_scale_bias_max=0.0,
+    )
+    depth = dataclasses.replace(scenario.depth, depth_units_m=FINE_UNITS_M)
+    return dataclasses.replace(scenario, noise=noise, depth=depth, depth_error=DepthError(**shapes))
+
+
+def _image_grid(width: int, height: int) -> np.ndarray:
+    return np.stack(np.meshgrid(np.arange(width), np.arange(height)), axis=-1).reshape(-1, 2)
+
+
+def test_a_flat_wall_with_a_disparity_offset_has_exactly_the_formula_s_error() -> None:
+    booth = build_booth(_faultless(load_scenario("quick"), disparity_offset_px=0.1), SEED)
+    serial, position = "213622070202", "h02-c1"
+    camera = booth.camera(serial)
+    d = camera.depth_error.disparity_offset_px
+    assert 0.05 <= abs(d) <= 0.1
+    depth_m = render_recording(booth, serial, position, np.random.default_rng(SEED)).frames()[0].depth_m
+    true_m = render_true_depth_image_m(booth, serial, position)
+    wall = _interior(render_surfaces(booth, serial, position) == Material.WALL) & (depth_m > 0)
+    assert wall.sum() > 5000
+    focal_baseline = camera.depth_intrinsics.fx * 0.055
+    expected_m = focal_baseline / (focal_baseline / true_m[wall] + d)
+    # half a 0.1 mm depth unit of rounding, float32 depth
+    assert np.abs(depth_m[wall] - expected_m).max() < FINE_UNITS_M / 2 + 2e-6
+    # the error grows as z^2: at 2 m about four times what it is at 1 m (the wall spans both)
+    error_m = depth_m[wall] - true_m[wall]
+    assert np.abs(error_m).max() > 1e-3
+    np.testing.assert_allclose(error_m, -d * true_m[wall] ** 2 / focal_baseline, rtol=0.02, atol=FINE_UNITS_M)
+
+
+def test_the_d435_has_its_own_baseline_and_serials() -> None:
+    scenario = dataclasses.replace(_faultless(load_scenario("quick"), disparity_offset_px=0.05), camera_model="D435")
+    booth = build_booth(scenario, SEED)
+    camera = booth.cameras[0]
+    assert camera.serial.startswith("72861207") and camera.device.name == "Intel RealSense D435"
+    assert camera.stereo_baseline_m == 0.05
+    assert camera.depth_error.focal_baseline_px_m == pytest.approx(camera.depth_intrinsics.fx * 0.05)
+
+
+@pytest.mark.parametrize("shape", FIELD_SHAPES)
+def test_each_field_has_the_rms_the_scenario_asks_and_zero_mean(shape: str) -> None:
+    booth = build_booth(_faultless(load_scenario("quick"), **{shape: SHAPE_RMS}), SEED)
+    grid = _image_grid(424, 240)
+    drawn = []
+    for camera in booth.cameras:
+        error = camera.depth_error_factor(grid) - 1
+        assert np.sqrt(np.mean(error**2)) == pytest.approx(SHAPE_RMS, rel=1e-9), camera.serial
+        assert abs(error.mean()) < 1e-12
+        drawn.append(error)
+    # a fresh draw per camera: no two cameras share a field
+    assert min(np.abs(a - b).max() for k, a in enumerate(drawn) for b in drawn[k + 1:]) > SHAPE_RMS / 10
+
+
+def test_the_rendered_depth_carries_exactly_the_ground_truth_s_error_model() -> None:
+    shapes = dict(disparity_offset_px=0.08, **dict.fromkeys(FIELD_SHAPES, SHAPE_RMS))
+    scenario = _faultless(load_scenario("quick"), **shapes)
+    scenario = dataclasses.replace(scenario, noise=dataclasses.replace(scenario.noise, smooth_error_rms=SHAPE_RMS,
+                                                                        depth_scale_bias_max=0.003))
+    booth = build_booth(scenario, SEED)
+    serial, position = "213622070303", "h03-c1"
+    camera = booth.camera(serial)
+    depth_m = render_recording(booth, serial, position, np.random.default_rng(SEED)).frames()[0].depth_m
+    true_m = render_true_depth_image_m(booth, serial, position)
+    surface = _interior(render_surfaces(booth, serial, position) >= 0) & (depth_m > 0)
+    rows, cols = np.nonzero(surface)
+    expected_m = camera.recorded_depth_m(true_m[rows, cols], np.column_stack([cols, rows]))
+    assert len(rows) > 20000
+    assert np.abs(depth_m[rows, cols] - expected_m).max() < FINE_UNITS_M / 2 + 5e-6
+    relative = depth_m[rows, cols] / true_m[rows, cols] - 1
+    assert np.std(relative) > 2 * SHAPE_RMS  # five fields and a z^2 disparity error are there
+
+
+def test_the_fields_have_their_shapes() -> None:
+    width, height = 424, 240
+    grid = _image_grid(width, height)
+    columns, rows = grid[:, 0].astype(np.float64), grid[:, 1].astype(np.float64)
+    design_plane = np.column_stack([np.ones(len(grid)), columns, rows])
+    for seed in range(3):
+        booth = build_booth(_faultless(load_scenario("quick"), tilt_rms=SHAPE_RMS), seed)
+        tilt = booth.cameras[0].depth_error_factor(grid) - 1
+        plane_residual = tilt - design_plane @ np.linalg.lstsq(design_plane, tilt, rcond=None)[0]
+        assert np.abs(plane_residual).max() < 1e-12
+        booth = build_booth(_faultless(load_scenario("quick"), bowl_rms=SHAPE_RMS), seed)
+        camera = booth.cameras[0]
+        bowl = camera.depth_error_factor(grid) - 1
+        # quadratic and rotationally symmetric: a + b u + c v + e (u^2 + v^2), centred near the principal point
+        design = np.column_stack([design_plane, columns**2 + rows**2])
+        a, b, c, e = np.linalg.lstsq(design, bowl, rcond=None)[0]
+        assert np.abs(bowl - design @ [a, b, c, e]).max() < 1e-9
+        centre = np.array([-b, -c]) / (2 * e)
+        intrinsics = camera.depth_intrinsics
+        assert np.linalg.norm(centre - [intrinsics.ppx, intrinsics.ppy]) <= 0.25 * width + 1e-6
+        booth = build_booth(_faultless(load_scenario("quick"), ripple_rms=SHAPE_RMS), seed)
+        ripple = (booth.cameras[0].depth_error_factor(grid) - 1).reshape(height, width)
+        spectrum = np.abs(np.fft.fft2(ripple * np.outer(np.hanning(height), np.hanning(width))))
+        k_v, k_u = np.unravel_index(np.argmax(spectrum), spectrum.shape)
+        cycles_u = min(k_u, width - k_u)  # cycles across the width and the height at the peak
+        cycles_v = min(k_v, height - k_v)
+        assert 1.5 <= cycles_u + cycles_v <= 5.5  # 2-4 cycles along the ripple (FFT bins of one cycle)
+
+
+def test_the_fixed_pattern_has_blobs_of_the_asked_size() -> None:
+    pattern = fixed_pattern(3, 15.0, 424, 240)
+    assert abs(pattern.mean()) < 1e-12 and np.sqrt(np.mean(pattern**2)) == pytest.approx(1.0)
+    # autocorrelation along rows: full width at half maximum = 15 px
+    spectrum = np.fft.rfft(pattern, n=2 * pattern.shape[1], axis=1)
+    correlation = np.fft.irfft(np.abs(spectrum) ** 2, axis=1).mean(axis=0)[:40]
+    correlation /= correlation[0]
+    half_width_px = np.interp(0.5, correlation[::-1], np.arange(40)[::-1])
+    assert 2 * half_width_px == pytest.approx(15.0, rel=0.15)
+    assert fixed_pattern(3, 15.0, 424, 240) is pattern and not np.array_equal(fixed_pattern(4, 15.0, 424, 240), pattern)
+
+
+def test_a_shape_switched_on_leaves_every_other_draw_alone() -> None:
+    quick = load_scenario("quick")
+    plain = build_booth(quick, SEED)
+    tilt = build_booth(dataclasses.replace(quick, depth_error=DepthError(tilt_rms=SHAPE_RMS)), SEED)
+    everything = build_booth(dataclasses.replace(quick, depth_error=DepthError(
+        disparity_offset_px=0.08, tilt_rms=SHAPE_RMS, ripple_rms=SHAPE_RMS, bowl_rms=SHAPE_RMS, pattern_rms=SHAPE_RMS,
+    )), SEED)
+    for before, with_tilt, with_all in zip(plain.cameras, tilt.cameras, everything.cameras, strict=True):
+        assert np.array_equal(before.world_from_depth, with_all.world_from_depth)
+        assert before.smooth_error_coeffs == with_all.smooth_error_coeffs
+        assert before.depth_scale_bias == with_all.depth_scale_bias
+        assert with_tilt.depth_error.tilt_per_px == with_all.depth_error.tilt_per_px != (0.0, 0.0)
+    cube_poses = [[p.world_from_cube.tolist() for p in booth.positions] for booth in (plain, everything)]
+    assert cube_poses[0] == cube_poses[1]
+
+
+def test_ground_truth_describes_each_camera_s_depth_error() -> None:
+    scenario = dataclasses.replace(load_scenario("quick"), depth_error=DepthError(disparity_offset_px=0.05,
+                                                                                 pattern_rms=SHAPE_RMS))
+    booth = build_booth(scenario, SEED)
+    truth = json.loads(json.dumps(booth.ground_truth()))
+    for camera in booth.cameras:
+        described = truth["depth_error"]["cameras"][camera.serial]
+        assert described["disparity_offset_px"] == camera.depth_error.disparity_offset_px != 0
+        assert described["pattern_seed"] == camera.depth_error.pattern_seed
+        assert truth["depth_error"]["stereo_baseline_m"][camera.serial] == 0.055
+
+
+@pytest.mark.parametrize(("text", "message"), [
+    ("[depth_error]\ntilt_rms = -0.001\n", r"field 'depth_error\.tilt_rms': must be >= 0"),
+    ("[depth_error]\nripple_cycles = [4.0, 2.0]\n", r"field 'depth_error\.ripple_cycles': must be \(min, max\)"),
+    ("[depth_error]\nbowl = 0.001\n", r"field 'depth_error\.bowl': unknown field"),
+    ('camera_model = "D455"\n', r"field 'camera_model'"),
+])
+def test_bad_depth_error_fields_are_named(tmp_path: Path, text: str, message: str) -> None:
+    path = _write(tmp_path, "shapes.toml", 'base = "quick"\n' + text)
+    with pytest.raises(ScenarioError, match=message):
+        load_scenario(path)
+
+
+def test_the_shipped_all_shapes_scenario_switches_every_shape_on() -> None:
+    scenario = load_scenario("depth_shapes")
+    shapes = scenario.depth_error
+    assert shapes.disparity_offset_px == 0.08 and scenario.noise.smooth_error_rms == SHAPE_RMS
+    assert all(getattr(shapes, name) == SHAPE_RMS for name in FIELD_SHAPES)
+    assert dataclasses.replace(scenario, depth_error=DepthError(), name="standard",
+                               description=load_scenario("standard").description) == load_scenario("standard")
