@@ -54,6 +54,23 @@ TOWEL_HALF_M = np.array([0.006, 0.17, 0.18])  # a green towel hung on a short wa
 TOWEL_GAP_M = 0.002  # between towel and wall
 TOWEL_SHIFT_M = 0.05  # random shift along the wall: further out, it is behind the cube for some views
 TOWEL_HEIGHT_M = (0.9, 1.4)  # centre height
+# Lights that make highlights: the ceiling lamp and an LED strip down the inner face of every
+# pillar, sampled as points (the diffuse shading's ambient and fill stand in for their spread light).
+CEILING_LAMP_M = np.array([0.0, 0.0, 2.35])
+CEILING_LAMP_INTENSITY = 0.5
+STRIP_HEIGHTS_M = (0.3, 2.1)
+STRIP_POINTS = 13
+STRIP_INTENSITY = 0.3  # each strip in all, relative to the ceiling lamp's 0.5
+STRIP_INSET_M = 0.05  # in front of the pillar's centre, towards the booth axis
+# The cube's paint: matte, with shiny spots (a fixed map per face); elsewhere a tenth as glossy.
+GLOSS_SEED = 2025
+GLOSS_GRID = 64  # cells across a face
+GLOSS_SPOT_CELLS = 3.0  # blur of the spot field (cells): spots of a few centimetres
+MATTE_GLOSS = 0.1
+# Planckian locus (Kim et al. 2002, cubic fits of CIE 1931 xy, 1667-25000 K) and CIE XYZ -> linear sRGB
+PLANCK_RANGE_K = (1667.0, 25000.0)
+XYZ_TO_LINEAR_SRGB = np.array([[3.2406, -1.5372, -0.4986], [-0.9689, 1.8758, 0.0415], [0.0557, -0.2040, 1.0570]])
+MIRED = 1e6  # mired = 1e6 / kelvin
 # The cube's marker: thin black curvy lines, the same physical cube in every scenario.
 MARKER_SEED = 2024
 MARKER_LINES_PER_FACE = 3
@@ -77,6 +94,7 @@ CAMERA_MODELS = {
 # switching one on changes neither the booth's other draws nor the other shapes' draws.
 DEPTH_ERROR_STREAM = 15
 DISPARITY_STREAM, TILT_STREAM, RIPPLE_STREAM, BOWL_STREAM, PATTERN_STREAM = range(5)
+COLOR_STREAM = 16  # the colour effects' per-camera draws, likewise apart
 DISPARITY_MIN_SHARE = 0.5  # a disparity offset's magnitude is drawn in [share, 1] x its amplitude
 # autocorrelation of white noise blurred with a Gaussian of std s is a Gaussian of std s sqrt(2),
 # whose full width at half maximum is 2 sqrt(2 ln 2) sqrt(2) s
@@ -257,6 +275,8 @@ class VirtualCamera:
     ``sum c[i][j] cos(i pi u/(W-1)) cos(j pi v/(H-1))`` over depth pixels (u, v) with
     ``smooth_error_coeffs`` c (zero mean over the image). ``color_gain`` multiplies R, G, B.
     ``stereo_baseline_m``: the distance between the two imagers (the left one is the depth origin).
+    ``white_balance_mired``: how far (mired) its auto white balance misjudged the booth light, and
+    ``white_balance_gain`` the per-channel gains (G = 1) that results in (on top of ``color_gain``).
     """
 
     serial: str
@@ -272,6 +292,8 @@ class VirtualCamera:
     color_gain: tuple[float, float, float]
     stereo_baseline_m: float = CAMERA_MODELS["D415"].stereo_baseline_m
     depth_error: CameraDepthError = CameraDepthError()
+    white_balance_mired: float = 0.0
+    white_balance_gain: tuple[float, float, float] = (1.0, 1.0, 1.0)
 
     @property
     def world_from_color(self) -> np.ndarray:
@@ -434,6 +456,14 @@ class VirtualBooth:
                 "stereo_baseline_m": {c.serial: c.stereo_baseline_m for c in self.cameras},
                 "cameras": {c.serial: c.depth_error.to_dict() for c in self.cameras},
             },
+            "color": {
+                c.serial: {
+                    "gain": list(c.color_gain),
+                    "white_balance_mired": c.white_balance_mired,
+                    "white_balance_gain": list(c.white_balance_gain),
+                }
+                for c in self.cameras
+            },
             "missing": {p.name: sorted(p.missing_serials) for p in self.positions if p.missing_serials},
             "three_face_views": {
                 p.name: [s for s in serials if self.sees_three_faces(s, p.name)] for p in self.positions
@@ -496,7 +526,72 @@ def _build_camera(scenario: Scenario, seed: int, row: int, col: int, rng: np.ran
         color_gain=_color_gain(noise.color_gain_max, rng),
         stereo_baseline_m=model.stereo_baseline_m,
         depth_error=_draw_depth_error(scenario, depth_intrinsics, model.stereo_baseline_m, (seed, row, col)),
+        **_draw_white_balance(scenario, np.random.default_rng([seed, COLOR_STREAM, row, col])),
     )
+
+
+def _draw_white_balance(scenario: Scenario, rng: np.random.Generator) -> dict[str, object]:
+    effects = scenario.color_effects
+    if not effects.white_balance_mired:
+        return {}
+    error_mired = float(rng.uniform(-1, 1) * effects.white_balance_mired)
+    assumed_k = MIRED / (MIRED / effects.light_cct_k + error_mired)
+    gain = white_balance_gain(effects.light_cct_k, assumed_k)
+    return {"white_balance_mired": error_mired, "white_balance_gain": gain}
+
+
+def planckian_rgb(cct_k: float) -> np.ndarray:
+    """Linear sRGB (3,) of a black body at ``cct_k`` kelvin, green = 1 (Kim et al.'s locus fit)."""
+    t = float(np.clip(cct_k, *PLANCK_RANGE_K))
+    if t <= 4000:
+        x = -0.2661239e9 / t**3 - 0.2343589e6 / t**2 + 0.8776956e3 / t + 0.179910
+    else:
+        x = -3.0258469e9 / t**3 + 2.1070379e6 / t**2 + 0.2226347e3 / t + 0.240390
+    if t <= 2222:
+        y = -1.1063814 * x**3 - 1.34811020 * x**2 + 2.18555832 * x - 0.20219683
+    elif t <= 4000:
+        y = -0.9549476 * x**3 - 1.37418593 * x**2 + 2.09137015 * x - 0.16748867
+    else:
+        y = 3.0817580 * x**3 - 5.87338670 * x**2 + 3.75112997 * x - 0.37001483
+    rgb = XYZ_TO_LINEAR_SRGB @ np.array([x / y, 1.0, (1 - x - y) / y])
+    return rgb / rgb[1]
+
+
+def white_balance_gain(light_k: float, assumed_k: float) -> tuple[float, float, float]:
+    """Per-channel gains (G = 1) of a camera that balanced for ``assumed_k`` under ``light_k``:
+    grey comes out with the light's colour divided by the assumed one's."""
+    gain = planckian_rgb(light_k) / planckian_rgb(assumed_k)
+    return (float(gain[0]), 1.0, float(gain[2]))
+
+
+def highlight_lights(scenario: Scenario) -> tuple[np.ndarray, np.ndarray]:
+    """Point lights that make highlights: positions (L, 3) world metres and intensities (L,)."""
+    positions, intensities = [CEILING_LAMP_M], [CEILING_LAMP_INTENSITY]
+    for col in range(1, scenario.cameras_per_row + 1):
+        pillar = pillar_xy(scenario, col)
+        foot = pillar - pillar / np.linalg.norm(pillar) * STRIP_INSET_M
+        for height in np.linspace(*STRIP_HEIGHTS_M, STRIP_POINTS):
+            positions.append(np.append(foot, height))
+            intensities.append(STRIP_INTENSITY / STRIP_POINTS)
+    return np.array(positions), np.array(intensities)
+
+
+@lru_cache(maxsize=4)
+def gloss_map(spot_fraction: float) -> np.ndarray:
+    """The cube paint's gloss (6 faces, GLOSS_GRID, GLOSS_GRID) in [MATTE_GLOSS, 1]: shiny spots
+    covering ``spot_fraction`` of each face, the same physical cube in every scenario. Cell (i, j)
+    covers the face's first and second tangent coordinates (``FACE_TANGENT_AXES`` order) from -e/2."""
+    rng = np.random.default_rng(GLOSS_SEED)
+    faces = []
+    for _ in range(len(FACE_NORMALS_CUBE)):
+        field = cv2.GaussianBlur(rng.standard_normal((GLOSS_GRID, GLOSS_GRID)), (0, 0), GLOSS_SPOT_CELLS)
+        shiny_cells = round(spot_fraction * field.size)
+        shiny = np.zeros(field.size, dtype=bool)
+        shiny[np.argsort(field, axis=None)[field.size - shiny_cells:]] = True
+        faces.append(np.where(shiny.reshape(field.shape), 1.0, MATTE_GLOSS))
+    gloss = np.stack(faces)
+    gloss.setflags(write=False)
+    return gloss
 
 
 def _draw_depth_error(

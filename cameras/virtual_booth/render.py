@@ -20,6 +20,7 @@ from calibration.transforms import apply_transform, invert_transform
 from cameras.errors import CameraError
 from cameras.recording import Recording, StreamFrames
 from cameras.virtual_booth.layout import (
+    GLOSS_GRID,
     MARKER_LINE_HALF_WIDTH_M,
     Box,
     CameraDepthError,
@@ -28,9 +29,12 @@ from cameras.virtual_booth.layout import (
     Primitive,
     VirtualBooth,
     VirtualCamera,
+    gloss_map,
+    highlight_lights,
     marker_lines,
     smooth_error_field,
 )
+from cameras.virtual_booth.scenario import ColorEffects
 
 FACES_PER_PRIMITIVE = 8  # surface code = primitive index * 8 + face index (boxes have 6 faces)
 NO_SURFACE = -1
@@ -70,6 +74,13 @@ ALBEDO = {  # linear RGB in [0, 1]
     Material.OCCLUDER: (0.05, 0.05, 0.05),  # black cable
 }
 MARKER_INK = np.array([0.04, 0.04, 0.04])
+# Colour effects (scenario.ColorEffects)
+SRGB_LINEAR_KNEE = 0.0031308  # sRGB: linear below this, a 1/2.4 power above
+SRGB_ENCODED_KNEE = 0.04045
+LUMA_WEIGHTS = np.array([0.2126, 0.7152, 0.0722], dtype=np.float32)  # Rec. 709 / sRGB luminance
+EXPOSURE_STRIDE_PX = 4  # auto exposure meters every 4th pixel
+EXPOSURE_GAIN_RANGE = (0.125, 8.0)  # +-3 stops of exposure control
+SPECULAR_CUTOFF = 1e-5  # a highlight lobe below this share of its peak is left out (< 0.1 level)
 # The face's 2-D coordinates: the two cube axes other than its normal's.
 FACE_TANGENT_AXES = ((1, 2), (1, 2), (0, 2), (0, 2), (0, 1), (0, 1))
 
@@ -100,8 +111,13 @@ def render_recording(booth: VirtualBooth, serial: str, position_name: str, rng: 
     scene = _visible_scene(booth, serial, position_name)
     depth_cast = _cast_image(scene, camera.world_from_depth, camera.depth_intrinsics)
     color_cast = _cast_image(scene, camera.world_from_color, camera.color_intrinsics)
-    gain = np.asarray(camera.color_gain, dtype=np.float32) * np.float32(COLOR_LEVELS)
-    shaded = np.rint(_shade(scene, color_cast, camera.world_from_color) * gain).astype(np.int16)
+    effects = booth.scenario.color_effects
+    linear = _shade(scene, color_cast, camera.world_from_color, effects, booth)
+    if effects.any:
+        shaded = _camera_response(linear, camera, effects)
+    else:  # the renderer's linear image, exactly as before the colour effects existed
+        gain = np.asarray(camera.color_gain, dtype=np.float32) * np.float32(COLOR_LEVELS)
+        shaded = np.rint(linear * gain).astype(np.int16)
     frames = booth.scenario.frames_per_position
     depth_model = _DepthModel.build(booth, camera, depth_cast.t)
     depth_images = tuple(depth_model.frame(rng) for _ in range(frames))
@@ -370,13 +386,18 @@ def _face_material(primitive: Primitive, face: int) -> int:
     return int(primitive.material)
 
 
-def _shade(scene: tuple[Primitive, ...], cast: _Cast, world_from_camera: np.ndarray) -> np.ndarray:
-    """Lambertian colour (H, W, 3) float32 in [0, ~1] of a cast, with the cube's marker lines.
+def _shade(
+    scene: tuple[Primitive, ...], cast: _Cast, world_from_camera: np.ndarray, effects: ColorEffects,
+    booth: VirtualBooth,
+) -> np.ndarray:
+    """Linear colour (H, W, 3) float32 in [0, ~1] of a cast: Lambertian, with the cube's marker
+    lines, and the cube's highlights when ``effects`` asks for them.
 
     Box faces have one normal and albedo each, looked up per pixel from the surface code; only
-    cylinders (curved) and the cube (marker lines) are worked out pixel by pixel in their windows.
+    cylinders (curved) and the cube (marker lines, gloss) are worked out pixel by pixel in their windows.
     """
-    normal_table, albedo_table = _surface_tables(scene)
+    normal_table, albedo_table = _surface_tables(scene, effects.cube_albedo)
+    highlights = None
     normals, albedo = normal_table[:, cast.surface], albedo_table[:, cast.surface]  # (3, H, W)
     origin = world_from_camera[:3, 3].astype(np.float32)[:, None, None]
     points = origin + np.where(np.isfinite(cast.t), cast.t, np.float32(0)) * cast.rays_world
@@ -391,21 +412,37 @@ def _shade(scene: tuple[Primitive, ...], cast: _Cast, world_from_camera: np.ndar
             normals[:, r0:r1, c0:c1][:, mask] = _cylinder_normals(primitive, window_points)
         else:
             faces = surface[mask] - index * FACES_PER_PRIMITIVE
-            ink = _on_marker_line(apply_transform(invert_transform(primitive.world_from_box), window_points.T), faces)
+            points_cube = apply_transform(invert_transform(primitive.world_from_box), window_points.T)
+            ink = _on_marker_line(points_cube, faces)
             window_albedo = albedo[:, r0:r1, c0:c1][:, mask]
             window_albedo[:, ink] = MARKER_INK[:, None]
             albedo[:, r0:r1, c0:c1][:, mask] = window_albedo
-    return np.moveaxis(albedo * _light(points, normals, cast.rays_world), 0, -1)
+            if effects.specular_strength:
+                if highlights is None:
+                    highlights = np.zeros(cast.t.shape, dtype=np.float32)
+                gloss = _gloss(points_cube, faces, float(primitive.half_extents_m[0]), effects.gloss_spot_fraction)
+                window_highlights = highlights[r0:r1, c0:c1]
+                window_highlights[mask] = effects.specular_strength * gloss * _specular(
+                    window_points, normals[:, r0:r1, c0:c1][:, mask], cast.rays_world[:, r0:r1, c0:c1][:, mask],
+                    booth, effects.specular_exponent,
+                )
+    radiance = albedo * _light(points, normals, cast.rays_world)
+    if highlights is not None:
+        radiance = radiance + highlights  # white: a dielectric reflects the light's own colour
+    return np.moveaxis(radiance, 0, -1)
 
 
-def _surface_tables(scene: tuple[Primitive, ...]) -> tuple[np.ndarray, np.ndarray]:
+def _surface_tables(
+    scene: tuple[Primitive, ...], cube_albedo: tuple[float, float, float] | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """Normal and albedo (3, codes + 1) of every surface code; the last column is "no surface"."""
     count = len(scene) * FACES_PER_PRIMITIVE
     normals = np.zeros((3, count + 1), dtype=np.float32)
     albedo = np.zeros((3, count + 1), dtype=np.float32)
+    table = ALBEDO if cube_albedo is None else {**ALBEDO, Material.CUBE: cube_albedo}
     for index, primitive in enumerate(scene):
         codes = slice(index * FACES_PER_PRIMITIVE, index * FACES_PER_PRIMITIVE + len(FACE_NORMALS_CUBE))
-        albedo[:, codes] = np.array([ALBEDO[Material(_face_material(primitive, f))] for f in range(6)]).T
+        albedo[:, codes] = np.array([table[Material(_face_material(primitive, f))] for f in range(6)]).T
         if isinstance(primitive, Box):
             outward = primitive.world_from_box[:3, :3] @ FACE_NORMALS_CUBE.T
             normals[:, codes] = -outward if primitive.inside else outward
@@ -443,6 +480,75 @@ def _light(points: np.ndarray, normals: np.ndarray, rays: np.ndarray) -> np.ndar
     lamp = (normals * to_lamp).sum(axis=0) / np.sqrt((to_lamp**2).sum(axis=0))
     fill = -(normals * rays).sum(axis=0) / np.sqrt((rays**2).sum(axis=0))
     return np.float32(AMBIENT) + np.float32(LAMP) * np.maximum(lamp, 0) + np.float32(FILL) * np.maximum(fill, 0)
+
+
+def _gloss(points_cube: np.ndarray, faces: np.ndarray, half_edge_m: float, spot_fraction: float) -> np.ndarray:
+    """Gloss (N,) of the cube's paint at points (N, 3) in the cube frame on faces (N,)."""
+    tangents = np.array(FACE_TANGENT_AXES)[faces]
+    coordinates = np.take_along_axis(points_cube, tangents, axis=1)  # (N, 2) from -half to +half
+    cells = np.clip(((coordinates / half_edge_m + 1) / 2 * GLOSS_GRID).astype(np.intp), 0, GLOSS_GRID - 1)
+    return gloss_map(spot_fraction)[faces, cells[:, 0], cells[:, 1]].astype(np.float32)
+
+
+def _specular(points: np.ndarray, normals: np.ndarray, rays: np.ndarray, booth: VirtualBooth,
+              exponent: float) -> np.ndarray:
+    """Blinn-Phong highlight (N,) at points (3, N) with normals (3, N) seen along rays (3, N),
+    summed over the booth's highlight lights (``layout.highlight_lights``).
+
+    With d = light - point, unit l = d / |d| and v (to the viewer): n . h = (n . l + n . v) /
+    sqrt(2 + 2 l . v). n . d, v . d and |d|^2 expand into products of the (L, 3) lights with the
+    (3, N) vectors: three small matrix products instead of (L, 3, N) arrays.
+    """
+    lights, intensities = highlight_lights(booth.scenario)
+    lights = lights.astype(np.float32)
+    to_viewer = -rays / np.sqrt(np.einsum("kn,kn->n", rays, rays))
+    n_v = np.einsum("kn,kn->n", normals, to_viewer)
+    distance = np.sqrt(
+        np.einsum("lk,lk->l", lights, lights)[:, None] - 2 * (lights @ points) + np.einsum("kn,kn->n", points, points)
+    )
+    n_l = (lights @ normals - np.einsum("kn,kn->n", normals, points)) / distance
+    l_v = (lights @ to_viewer - np.einsum("kn,kn->n", to_viewer, points)) / distance
+    n_h = (n_l + n_v) / np.sqrt(np.maximum(2 + 2 * l_v, np.float32(1e-12)))
+    # the power only where the lobe is visible at all (it is the costly part)
+    lit = (n_l > 0) & (n_v[None, :] > 0) & (n_h > np.float32(SPECULAR_CUTOFF ** (1 / exponent)))
+    lobe = np.zeros(n_h.shape, dtype=np.float32)
+    lobe[lit] = n_h[lit] ** np.float32(exponent)
+    return intensities.astype(np.float32) @ lobe
+
+
+def _camera_response(linear: np.ndarray, camera: VirtualCamera, effects: ColorEffects) -> np.ndarray:
+    """8-bit levels (H, W, 3) int16 from linear radiance (H, W, 3): the camera's gains and white
+    balance, auto exposure, clipping at full well and the sRGB curve, as its ISP applies them."""
+    gains = np.asarray(camera.color_gain, dtype=np.float32) * np.asarray(camera.white_balance_gain, dtype=np.float32)
+    exposed = linear * gains
+    if effects.auto_exposure:
+        # metering on the median: it commutes with the tone curve, so the median encodes to the target
+        luminance = exposed[::EXPOSURE_STRIDE_PX, ::EXPOSURE_STRIDE_PX] @ LUMA_WEIGHTS
+        median = float(np.median(luminance))
+        target = effects.exposure_target
+        if effects.srgb_gamma:
+            target = float(srgb_decode(np.float32(target)))
+        if median > 0:
+            exposed *= np.float32(np.clip(target / median, *EXPOSURE_GAIN_RANGE))
+    clipped = np.clip(exposed, 0, 1)
+    encoded = srgb_encode(clipped) if effects.srgb_gamma else clipped
+    return np.rint(encoded * np.float32(COLOR_LEVELS)).astype(np.int16)
+
+
+def srgb_encode(linear: np.ndarray) -> np.ndarray:
+    """The sRGB transfer curve (IEC 61966-2-1): linear [0, 1] -> encoded [0, 1], same dtype."""
+    dtype = linear.dtype.type
+    low = linear * dtype(12.92)
+    high = dtype(1.055) * np.power(np.maximum(linear, dtype(SRGB_LINEAR_KNEE)), dtype(1 / 2.4)) - dtype(0.055)
+    return np.where(linear <= dtype(SRGB_LINEAR_KNEE), low, high)
+
+
+def srgb_decode(encoded: np.ndarray) -> np.ndarray:
+    """Inverse of ``srgb_encode``: encoded [0, 1] -> linear [0, 1], same dtype."""
+    dtype = np.asarray(encoded).dtype.type
+    low = encoded / dtype(12.92)
+    high = np.power((np.maximum(encoded, dtype(SRGB_ENCODED_KNEE)) + dtype(0.055)) / dtype(1.055), dtype(2.4))
+    return np.where(encoded <= dtype(SRGB_ENCODED_KNEE), low, high)
 
 
 def _color_frame(shaded_levels: np.ndarray, noise_table: np.ndarray, rng: np.random.Generator) -> np.ndarray:

@@ -110,6 +110,42 @@ class DepthError:
 
 
 @dataclass(frozen=True, slots=True)
+class ColorEffects:
+    """What a real colour camera and real materials add to the renderer's linear, matte image; all
+    off by default.
+
+    ``srgb_gamma``: encode with the sRGB transfer curve (IEC 61966-2-1) before 8-bit quantisation,
+    as the camera's ISP does (the renderer is linear without it). ``auto_exposure``: per recording,
+    scale the exposure so the median luminance encodes to ``exposure_target`` (0..1; 0.5 matches
+    the real D435 recording), then clip at the sensor's full well. ``white_balance_mired``: each
+    camera's auto white balance misjudges the booth light (``light_cct_k``, kelvin) by a draw in
+    +- this many mired (1e6 / K), giving per-channel gains from the Planckian locus (a warm or
+    cool cast on grey). ``specular_strength``: the cube's paint is matte with shiny spots
+    (``gloss_spot_fraction`` of its surface; the rest a tenth as glossy): Blinn-Phong highlights
+    (exponent ``specular_exponent``) of the ceiling lamp and of an LED strip on every pillar, white,
+    added to the linear radiance (strength 1: a spot facing the lamp's mirror direction gets the
+    lamp's full diffuse irradiance on top). ``cube_albedo``: the cube's linear RGB reflectance
+    instead of the renderer's (0.18, 0.62, 0.22).
+    """
+
+    srgb_gamma: bool = False
+    auto_exposure: bool = False
+    exposure_target: float = 0.5
+    white_balance_mired: float = 0.0
+    light_cct_k: float = 4000.0
+    specular_strength: float = 0.0
+    specular_exponent: float = 150.0
+    gloss_spot_fraction: float = 0.25
+    cube_albedo: tuple[float, float, float] | None = None
+
+    @property
+    def any(self) -> bool:
+        """Whether any effect is on (off: the renderer's linear image, as before they existed)."""
+        return bool(self.srgb_gamma or self.auto_exposure or self.white_balance_mired or self.specular_strength
+                    or self.cube_albedo is not None)
+
+
+@dataclass(frozen=True, slots=True)
 class Perturbation:
     """How far each camera's mount is off its nominal pose: up to ``position_m`` per axis and a
     rotation of up to ``angle_deg`` about a random axis."""
@@ -181,6 +217,7 @@ class Scenario:
     tripod: Tripod
     hard: HardExtras
     depth_error: DepthError = DepthError()
+    color_effects: ColorEffects = ColorEffects()
 
     @property
     def positions_count(self) -> int:
@@ -251,6 +288,25 @@ class _DepthErrorModel(_Strict):
         return cycles
 
 
+class _ColorEffectsModel(_Strict):
+    srgb_gamma: bool = False
+    auto_exposure: bool = False
+    exposure_target: float = Field(default=0.5, gt=0, lt=1)
+    white_balance_mired: float = Field(default=0.0, ge=0, le=200)
+    light_cct_k: float = Field(default=4000.0, ge=2000, le=10000)
+    specular_strength: float = Field(default=0.0, ge=0, le=10)
+    specular_exponent: float = Field(default=150.0, ge=1, le=10000)
+    gloss_spot_fraction: float = Field(default=0.25, ge=0, le=1)
+    cube_albedo: tuple[float, float, float] | None = None
+
+    @field_validator("cube_albedo")
+    @classmethod
+    def _reflectance(cls, albedo: tuple[float, float, float] | None) -> tuple[float, float, float] | None:
+        if albedo is not None and not all(0 <= a <= 1 for a in albedo):
+            raise ValueError("each channel must be a reflectance in 0..1")
+        return albedo
+
+
 class _PerturbationModel(_Strict):
     position_m: float = Field(ge=0, lt=0.2)
     angle_deg: float = Field(ge=0, lt=15)
@@ -304,6 +360,7 @@ class _ScenarioModel(_Strict):
     tripod: _TripodModel
     hard: _HardModel = _HardModel()
     depth_error: _DepthErrorModel = _DepthErrorModel()
+    color_effects: _ColorEffectsModel = _ColorEffectsModel()
 
     @field_validator("cameras_per_row")
     @classmethod
@@ -459,4 +516,5 @@ def _to_scenario(model: _ScenarioModel) -> Scenario:
         tripod=Tripod(**model.tripod.model_dump()),
         hard=HardExtras(**model.hard.model_dump()),
         depth_error=DepthError(**model.depth_error.model_dump()),
+        color_effects=ColorEffects(**model.color_effects.model_dump()),
     )

@@ -28,9 +28,16 @@ from cameras.virtual_booth import (
     render_true_depth_image_m,
     render_true_depth_m,
 )
-from cameras.virtual_booth.layout import face_cosines, fixed_pattern, smooth_error_field
-from cameras.virtual_booth.render import STEREO_BASELINE_M
-from cameras.virtual_booth.scenario import DepthError, Scenario
+from cameras.virtual_booth.layout import (
+    face_cosines,
+    fixed_pattern,
+    gloss_map,
+    planckian_rgb,
+    smooth_error_field,
+    white_balance_gain,
+)
+from cameras.virtual_booth.render import STEREO_BASELINE_M, srgb_decode, srgb_encode
+from cameras.virtual_booth.scenario import ColorEffects, DepthError, Scenario
 
 SEED = 7
 TRUTH_TOLERANCE_M = 1e-6
@@ -590,3 +597,130 @@ def test_the_shipped_all_shapes_scenario_switches_every_shape_on() -> None:
     assert all(getattr(shapes, name) == SHAPE_RMS for name in FIELD_SHAPES)
     assert dataclasses.replace(scenario, depth_error=DepthError(), name="standard",
                                description=load_scenario("standard").description) == load_scenario("standard")
+
+
+# --------------------------------------------------------------------------------------------
+# Colour effects
+
+
+def _clean_colour(scenario: Scenario, **effects: object) -> Scenario:
+    """The scenario without colour noise or per-camera gains, with only the given colour effects."""
+    noise = dataclasses.replace(scenario.noise, color_sigma=0.0, color_gain_max=0.0)
+    return dataclasses.replace(scenario, noise=noise, color_effects=ColorEffects(**effects))  # type: ignore[arg-type]
+
+
+def _colour_and_labels(booth: VirtualBooth, serial: str, position: str) -> tuple[np.ndarray, np.ndarray]:
+    recording = render_recording(booth, serial, position, np.random.default_rng(SEED))
+    assert recording.color is not None
+    return recording.color.images[0].astype(np.float64), render_surfaces(booth, serial, position, stream="color")
+
+
+def test_srgb_curve() -> None:
+    assert float(srgb_encode(np.float64(0.5))) == pytest.approx(0.7354, abs=1e-4)
+    assert float(srgb_encode(np.float64(0.0031308))) == pytest.approx(0.04045, abs=1e-5)
+    assert float(srgb_encode(np.float64(1.0))) == pytest.approx(1.0)
+    levels = np.linspace(0, 1, 1001)
+    np.testing.assert_allclose(srgb_decode(srgb_encode(levels)), levels, atol=1e-12)
+
+
+def test_gamma_encodes_the_linear_image() -> None:
+    quick = load_scenario("quick")
+    serial, position = "213622070102", "h02-c1"
+    linear, labels = _colour_and_labels(build_booth(_clean_colour(quick), SEED), serial, position)
+    encoded, _ = _colour_and_labels(build_booth(_clean_colour(quick, srgb_gamma=True), SEED), serial, position)
+    lit = linear > 0.05 * 255  # where the curve's slope (at most 2.5 here) keeps rounding small
+    expected = 255 * srgb_encode(linear[lit] / 255)
+    assert lit.mean() > 0.5
+    assert np.abs(encoded[lit] - expected).max() <= 2.0
+    assert np.median(encoded[lit] - linear[lit]) > 20  # mid tones come out much brighter
+    assert (labels >= 0).all()
+
+
+def test_white_balance_casts_grey_with_the_planckian_gains() -> None:
+    scenario = _clean_colour(load_scenario("quick"), white_balance_mired=40.0, light_cct_k=4000.0)
+    booth = build_booth(scenario, SEED)
+    mireds = [c.white_balance_mired for c in booth.cameras]
+    assert max(abs(m) for m in mireds) <= 40 and len(set(mireds)) == len(mireds) and min(mireds) < 0 < max(mireds)
+    for camera in booth.cameras[:3]:
+        image, labels = _colour_and_labels(booth, camera.serial, "h01-c1")
+        wall = _interior(labels == Material.WALL) & (image.max(axis=-1) < 250)
+        ratios = image[wall].sum(axis=0) / image[wall, 1].sum()
+        neutral = np.array(ALBEDO_WALL) / ALBEDO_WALL[1]
+        np.testing.assert_allclose(ratios, neutral * camera.white_balance_gain, rtol=0.01)
+    # a camera that took the light for warmer than it is boosts blue: a cool cast, and the reverse
+    warm_guess = white_balance_gain(4000.0, 3500.0)
+    cool_guess = white_balance_gain(4000.0, 4500.0)
+    assert warm_guess[2] > 1 > warm_guess[0] and cool_guess[0] > 1 > cool_guess[2]
+    assert white_balance_gain(5000.0, 5000.0) == (1.0, 1.0, 1.0)
+    # the locus runs from red to blue as the temperature rises
+    assert planckian_rgb(2700.0)[0] > planckian_rgb(4000.0)[0] > planckian_rgb(6500.0)[0]
+    assert planckian_rgb(2700.0)[2] < planckian_rgb(4000.0)[2] < planckian_rgb(6500.0)[2]
+
+
+ALBEDO_WALL = (0.84, 0.84, 0.82)  # the renderer's wall reflectance (linear)
+
+
+def test_auto_exposure_meters_the_median_to_its_target() -> None:
+    scenario = _clean_colour(load_scenario("quick"), srgb_gamma=True, auto_exposure=True, exposure_target=0.45)
+    booth = build_booth(scenario, SEED)
+    fixed = build_booth(_clean_colour(load_scenario("quick"), srgb_gamma=True), SEED)
+    exposures = []
+    for camera in booth.cameras[::3]:
+        image, _ = _colour_and_labels(booth, camera.serial, "h03-c1")
+        luminance = srgb_decode(image / 255) @ np.array([0.2126, 0.7152, 0.0722])
+        assert float(srgb_encode(np.median(luminance))) == pytest.approx(0.45, abs=0.01)
+        unexposed, _ = _colour_and_labels(fixed, camera.serial, "h03-c1")
+        exposures.append(np.median(srgb_decode(image / 255)) / np.median(srgb_decode(unexposed / 255)))
+    assert max(exposures) / min(exposures) > 1.05  # each camera meters its own view
+
+
+def test_highlights_brighten_only_the_cube_mostly_in_its_shiny_spots() -> None:
+    quick = load_scenario("quick")
+    matte = build_booth(_clean_colour(quick, srgb_gamma=True), SEED)
+    spotted = build_booth(_clean_colour(quick, srgb_gamma=True, specular_strength=4.0), SEED)
+    unspotted = build_booth(_clean_colour(quick, srgb_gamma=True, specular_strength=4.0, gloss_spot_fraction=0.0), SEED)
+    brightest, washed, brightest_unspotted = [], [], []
+    for camera in matte.cameras:
+        before, labels = _colour_and_labels(matte, camera.serial, "h01-c1")
+        after, _ = _colour_and_labels(spotted, camera.serial, "h01-c1")
+        cube = labels == Material.CUBE
+        assert np.array_equal(before[~cube], after[~cube])
+        gain = (after - before).max(axis=-1)[cube]
+        assert (gain >= 0).all()
+        brightest.append(gain.max())
+        washed.append(np.mean(gain > 30))
+        brightest_unspotted.append((_colour_and_labels(unspotted, camera.serial, "h01-c1")[0] - before).max())
+    assert max(brightest) > 80
+    assert max(brightest_unspotted) < max(brightest) / 3  # the matte paint a tenth as glossy: a faint sheen
+    assert max(washed) > 2 * min(washed)  # angle dependent: how much of the cube catches a light varies by view
+    gloss = gloss_map(0.25)
+    assert gloss.shape == (6, 64, 64) and np.mean(gloss == 1.0) == pytest.approx(0.25, abs=0.01)
+    assert set(np.unique(gloss)) == {0.1, 1.0}
+
+
+def test_the_cube_can_be_another_green() -> None:
+    quick = load_scenario("quick")
+    serial, position = "213622070102", "h03-c2"
+    image, labels = _colour_and_labels(build_booth(_clean_colour(quick, cube_albedo=(0.05, 0.40, 0.30)), SEED),
+                                       serial, position)
+    hsv = cv2.cvtColor(image.astype(np.uint8), cv2.COLOR_RGB2HSV)
+    cube = _interior(labels == Material.CUBE)
+    hue_deg = 60 * (2 + (0.30 - 0.05) / (0.40 - 0.05))  # the albedo's own hue (G largest): 163 deg
+    assert np.median(hsv[cube][:, 0]) == pytest.approx(hue_deg / 2, abs=1)  # OpenCV: half degrees
+
+
+def test_the_shipped_colour_scenario_switches_every_effect_on() -> None:
+    effects = load_scenario("colour_realism").color_effects
+    assert effects.srgb_gamma and effects.auto_exposure and effects.white_balance_mired > 0
+    assert effects.specular_strength > 0 and effects.any and not ColorEffects().any
+
+
+@pytest.mark.parametrize(("text", "message"), [
+    ("[color_effects]\ncube_albedo = [0.1, 1.2, 0.1]\n", r"field 'color_effects\.cube_albedo': each channel"),
+    ("[color_effects]\nexposure_target = 1.5\n", r"field 'color_effects\.exposure_target': must be < 1"),
+    ("[color_effects]\ngamma = true\n", r"field 'color_effects\.gamma': unknown field"),
+])
+def test_bad_colour_fields_are_named(tmp_path: Path, text: str, message: str) -> None:
+    path = _write(tmp_path, "colour.toml", 'base = "quick"\n' + text)
+    with pytest.raises(ScenarioError, match=message):
+        load_scenario(path)
