@@ -50,7 +50,8 @@ def _add_synth(commands: argparse._SubParsersAction) -> None:
     parser.add_argument(
         "--scenario",
         default="standard",
-        help="bundled scenario (standard, quick, hard) or a .toml/.json file (default: standard)",
+        help="bundled scenario (standard, quick, hard, depth_shapes, colour_realism, partial_views, "
+        "curtain_open, other_booth) or a .toml/.json file (default: standard)",
     )
     parser.add_argument("--seed", type=int, default=0, help="random seed (default: 0)")
     parser.add_argument(

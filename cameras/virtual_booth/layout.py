@@ -71,6 +71,16 @@ MATTE_GLOSS = 0.1
 PLANCK_RANGE_K = (1667.0, 25000.0)
 XYZ_TO_LINEAR_SRGB = np.array([[3.2406, -1.5372, -0.4986], [-0.9689, 1.8758, 0.0415], [0.0557, -0.2040, 1.0570]])
 MIRED = 1e6  # mired = 1e6 / kelvin
+# Scene variations
+SIDES = {"+x": (0, 1.0), "-x": (0, -1.0), "+y": (1, 1.0), "-y": (1, -1.0)}  # wall -> (axis, sign)
+STAND_HEIGHT_M = 2.0  # a light or microphone stand
+DESK_HALF_M = np.array([0.35, 0.7, 0.375])  # a desk beyond an open side: 0.7 x 1.4 x 0.75 m
+SHELF_HALF_M = np.array([0.2, 0.5, 0.9])  # a shelf against the room's far wall
+FURNITURE_GAP_M = 0.02
+FURNITURE_SPREAD = 0.8  # furniture stands within this share of the booth's width from its axis
+PERSON_WALL_CLEARANCE_M = 0.25  # a person's centre stays this far inside the walls
+PERSON_TORSO_HALF_M = np.array([0.11, 0.19, 0.3])  # facing +x in its own frame: depth, width, height
+PERSON_TORSO_CENTRE_M = 1.15
 # The cube's marker: thin black curvy lines, the same physical cube in every scenario.
 MARKER_SEED = 2024
 MARKER_LINES_PER_FACE = 3
@@ -95,6 +105,8 @@ CAMERA_MODELS = {
 DEPTH_ERROR_STREAM = 15
 DISPARITY_STREAM, TILT_STREAM, RIPPLE_STREAM, BOWL_STREAM, PATTERN_STREAM = range(5)
 COLOR_STREAM = 16  # the colour effects' per-camera draws, likewise apart
+SCENE_STREAM = 17  # and the scene variations' (people, stands, curtains, furniture)
+PERSON_STREAM, STATIC_STREAM = range(2)
 DISPARITY_MIN_SHARE = 0.5  # a disparity offset's magnitude is drawn in [share, 1] x its amplitude
 # autocorrelation of white noise blurred with a Gaussian of std s is a Gaussian of std s sqrt(2),
 # whose full width at half maximum is 2 sqrt(2 ln 2) sqrt(2) s
@@ -113,6 +125,20 @@ class Material(IntEnum):
     CUBE = 6
     DISTRACTOR = 7
     OCCLUDER = 8
+    CURTAIN = 9
+    CLOTHES = 10
+    SKIN = 11
+    FURNITURE = 12
+
+
+PERSON_LIMBS = (  # (lateral offset m, radius m, bottom m, top m, material): legs, arms, neck and head
+    (-0.1, 0.075, 0.0, 0.86, Material.CLOTHES),
+    (0.1, 0.075, 0.0, 0.86, Material.CLOTHES),
+    (-0.245, 0.045, 0.8, 1.43, Material.CLOTHES),
+    (0.245, 0.045, 0.8, 1.43, Material.CLOTHES),
+    (0.0, 0.05, 1.45, 1.52, Material.SKIN),
+    (0.0, 0.095, 1.52, 1.74, Material.SKIN),
+)
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -152,7 +178,32 @@ class Cylinder:
         return low + (CORNER_SIGNS + 1) / 2 * (high - low)
 
 
-Primitive = Box | Cylinder
+@dataclass(frozen=True, slots=True, eq=False)
+class Curtain:
+    """A hanging curtain with vertical folds: in its own frame (``world_from_curtain`` (4, 4):
+    x across the curtain towards the booth, y along it, z up, origin at its mid-line on the floor)
+    the cloth is ``x = fold_amplitude_m sin(2 pi y / fold_width_m + phase_rad)`` for |y| up to
+    ``half_width_m`` and z from 0 to ``height_m``. Metres, radians."""
+
+    world_from_curtain: np.ndarray
+    half_width_m: float
+    height_m: float
+    fold_amplitude_m: float
+    fold_width_m: float
+    phase_rad: float
+    material: Material = Material.CURTAIN
+
+    def corners_world(self) -> np.ndarray:
+        """Corners (8, 3) of the box the cloth fills, world frame, metres."""
+        half = np.array([self.fold_amplitude_m, self.half_width_m, self.height_m / 2])
+        return apply_transform(self.world_from_curtain, CORNER_SIGNS * half + [0.0, 0.0, self.height_m / 2])
+
+    def offset_m(self, along_m: np.ndarray) -> np.ndarray:
+        """The cloth's x (towards the booth) at positions ``along_m`` along it, curtain frame."""
+        return self.fold_amplitude_m * np.sin(2 * np.pi / self.fold_width_m * along_m + self.phase_rad)
+
+
+Primitive = Box | Cylinder | Curtain
 
 
 @dataclass(frozen=True, slots=True)
@@ -341,8 +392,9 @@ def smooth_error_field(coeffs: tuple[tuple[float, ...], ...], u: np.ndarray, v: 
 @dataclass(frozen=True, slots=True, eq=False)
 class CubePosition:
     """One placement of the cube: ``name`` ``h<NN>-c<K>``, centre height above the floor in
-    metres, ``world_from_cube`` (4, 4) (cube frame of ``calibration.observation``, +z up), and the
-    serials of cameras that did not record it."""
+    metres, ``world_from_cube`` (4, 4) (cube frame of ``calibration.observation``, +z up), the
+    serials of cameras that did not record it, and where a person stands beside the cube, if one
+    does: ``person_pose`` (x m, y m, yaw rad) on the floor, facing the cube."""
 
     name: str
     height_index: int
@@ -350,6 +402,7 @@ class CubePosition:
     height_m: float
     world_from_cube: np.ndarray
     missing_serials: frozenset[str]
+    person_pose: tuple[float, float, float] | None = None
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -403,7 +456,8 @@ class VirtualBooth:
 
     def scene(self, position_name: str) -> tuple[Primitive, ...]:
         """Every primitive in the booth with the cube and its tripod at this position."""
-        return self.static_scene + cube_and_tripod(self.scenario, self.position(position_name))
+        position = self.position(position_name)
+        return self.static_scene + cube_and_tripod(self.scenario, position) + person(position)
 
     def reference_from_camera(self, serial: str) -> np.ndarray:
         """True ``T_reference_from_camera`` (4, 4) of one camera."""
@@ -464,6 +518,13 @@ class VirtualBooth:
                 }
                 for c in self.cameras
             },
+            "scene": {
+                "orientation": self.scenario.orientation,
+                "curtain_sides": list(self.scenario.walls.curtain_sides),
+                "open_sides": list(self.scenario.walls.open_sides),
+                "flat_planes": "floor, ceiling and the walls of sides neither curtained nor open",
+                "person_pose": {p.name: list(p.person_pose) for p in self.positions if p.person_pose is not None},
+            },
             "missing": {p.name: sorted(p.missing_serials) for p in self.positions if p.missing_serials},
             "three_face_views": {
                 p.name: [s for s in serials if self.sees_three_faces(s, p.name)] for p in self.positions
@@ -493,7 +554,9 @@ def build_booth(scenario: Scenario, seed: int) -> VirtualBooth:
         for col in range(1, scenario.cameras_per_row + 1)
     )
     positions = _build_positions(scenario, [c.serial for c in cameras], rng)
+    positions = _place_people(scenario, positions, np.random.default_rng([seed, SCENE_STREAM, PERSON_STREAM]))
     static = _enclosure(scenario) + _pillars(scenario) + _housings(cameras) + _clutter(scenario, rng)
+    static += _scene_variations(scenario, np.random.default_rng([seed, SCENE_STREAM, STATIC_STREAM]))
     return VirtualBooth(scenario=scenario, seed=seed, cameras=cameras, positions=positions, static_scene=static)
 
 
@@ -666,8 +729,11 @@ def _camera_pose(scenario: Scenario, row: int, col: int, rng: np.random.Generato
     target = np.array([0.0, 0.0, _aim_height(scenario, height_m, float(np.linalg.norm(position[:2])))])
     forward = (target - position) / np.linalg.norm(target - position)
     down = -WORLD_UP + forward * forward[2]  # world down, made orthogonal to the optical axis
-    x_axis = down / np.linalg.norm(down)  # portrait: image columns run down the world
-    nominal = np.column_stack([x_axis, np.cross(forward, x_axis), forward])
+    down /= np.linalg.norm(down)
+    if scenario.orientation == "portrait":  # image columns run down the world
+        nominal = np.column_stack([down, np.cross(forward, down), forward])
+    else:  # landscape: image rows run down the world
+        nominal = np.column_stack([np.cross(down, forward), down, forward])
     perturbation = scenario.perturbation
     tilt = Rotation.from_rotvec(_random_unit(rng) * np.radians(rng.uniform(0, perturbation.angle_deg)))
     offset = rng.uniform(-perturbation.position_m, perturbation.position_m, 3)
@@ -752,17 +818,131 @@ def _build_positions(scenario: Scenario, serials: list[str], rng: np.random.Gene
 
 
 def _enclosure(scenario: Scenario) -> tuple[Primitive, ...]:
-    half = np.append(np.asarray(scenario.booth_size_m) / 2 + WALL_CLEARANCE_M, CEILING_HEIGHT_M / 2)
+    """The booth's floor, walls and ceiling: one box seen from inside. An open side moves that
+    wall ``open_side_distance_m`` out, where the room around the booth ends."""
+    low, high = wall_offsets(scenario)
+    for side in scenario.walls.open_sides:
+        axis, sign = SIDES[side]
+        if sign > 0:
+            high[axis] += scenario.walls.open_side_distance_m
+        else:
+            low[axis] -= scenario.walls.open_side_distance_m
+    centre = np.append((low + high) / 2, CEILING_HEIGHT_M / 2)
+    half = np.append((high - low) / 2, CEILING_HEIGHT_M / 2)
     wall = Material.WALL
     return (
         Box(
-            world_from_box=make_transform(np.eye(3), [0.0, 0.0, CEILING_HEIGHT_M / 2]),
+            world_from_box=make_transform(np.eye(3), centre),
             half_extents_m=half,
             material=wall,
             inside=True,
             face_materials=(wall, wall, wall, wall, Material.CEILING, Material.FLOOR),
         ),
     )
+
+
+def wall_offsets(scenario: Scenario) -> tuple[np.ndarray, np.ndarray]:
+    """The booth walls' positions: (x, y) of the -x/-y walls and of the +x/+y walls, metres."""
+    half = np.asarray(scenario.booth_size_m) / 2 + WALL_CLEARANCE_M
+    return -half, half.copy()
+
+
+def _scene_variations(scenario: Scenario, rng: np.random.Generator) -> tuple[Primitive, ...]:
+    """Curtains, stands and the furniture beyond open sides, each drawn from ``rng`` only when on
+    (so a booth without them builds exactly as before they existed)."""
+    parts: list[Primitive] = [_curtain(scenario, side, rng) for side in scenario.walls.curtain_sides]
+    occlusion = scenario.occlusion
+    for _ in range(occlusion.rods):
+        distance, angle = rng.uniform(*occlusion.rod_distance_m), rng.uniform(0, 2 * np.pi)
+        foot = distance * np.array([np.cos(angle), np.sin(angle), 0.0])
+        parts.append(Cylinder(foot, foot + WORLD_UP * STAND_HEIGHT_M, occlusion.rod_radius_m, Material.OCCLUDER))
+    for side in scenario.walls.open_sides:
+        parts.extend(_furniture(scenario, side, rng))
+    return tuple(parts)
+
+
+def _curtain(scenario: Scenario, side: str, rng: np.random.Generator) -> Curtain:
+    walls = scenario.walls
+    axis, sign = SIDES[side]
+    low, high = wall_offsets(scenario)
+    wall_at = high[axis] if sign > 0 else low[axis]
+    other = 1 - axis
+    inward = np.zeros(3)
+    inward[axis] = -sign
+    along = np.zeros(3)
+    along[other] = 1.0
+    origin = np.zeros(3)
+    origin[axis] = wall_at - sign * (walls.curtain_gap_m + walls.curtain_fold_depth_m / 2)
+    rotation = np.column_stack([inward, along, np.cross(inward, along)])
+    if rotation[2, 2] < 0:  # keep z up: flip the along axis
+        rotation[:, 1] *= -1
+        rotation[:, 2] *= -1
+    return Curtain(
+        world_from_curtain=make_transform(rotation, origin),
+        half_width_m=float(high[other] - low[other]) / 2,
+        height_m=walls.curtain_height_m,
+        fold_amplitude_m=walls.curtain_fold_depth_m / 2,
+        fold_width_m=walls.curtain_fold_width_m,
+        phase_rad=float(rng.uniform(0, 2 * np.pi)),
+    )
+
+
+def _furniture(scenario: Scenario, side: str, rng: np.random.Generator) -> list[Primitive]:
+    """A desk out in the room beyond an open side and a shelf against its far wall."""
+    axis, sign = SIDES[side]
+    low, high = wall_offsets(scenario)
+    booth_wall = high[axis] if sign > 0 else low[axis]
+    distance = scenario.walls.open_side_distance_m
+    other = 1 - axis
+    parts: list[Primitive] = []
+    for half_extents, out_m in (
+        (DESK_HALF_M, distance * rng.uniform(0.3, 0.6)),
+        (SHELF_HALF_M, distance - SHELF_HALF_M[0] - FURNITURE_GAP_M),
+    ):
+        centre = np.zeros(3)
+        centre[axis] = booth_wall + sign * max(out_m, half_extents[0] + FURNITURE_GAP_M)
+        centre[other] = rng.uniform(low[other], high[other]) * FURNITURE_SPREAD
+        centre[2] = half_extents[2]
+        half = np.empty(3)
+        half[axis], half[other], half[2] = half_extents  # (depth away from the booth, width along it, height)
+        parts.append(Box(make_transform(np.eye(3), centre), half, Material.FURNITURE))
+    return parts
+
+
+def _place_people(
+    scenario: Scenario, positions: tuple[CubePosition, ...], rng: np.random.Generator
+) -> tuple[CubePosition, ...]:
+    """Each position with a person standing beside the cube, facing it (when the scenario has one)."""
+    if not scenario.occlusion.person:
+        return positions
+    placed = []
+    low, high = wall_offsets(scenario)
+    for position in positions:
+        centre = position.world_from_cube[:2, 3]
+        distance, angle = rng.uniform(*scenario.occlusion.person_distance_m), rng.uniform(0, 2 * np.pi)
+        spot = np.clip(centre + distance * np.array([np.cos(angle), np.sin(angle)]),
+                       low + PERSON_WALL_CLEARANCE_M, high - PERSON_WALL_CLEARANCE_M)
+        facing = np.arctan2(*(centre - spot)[::-1])
+        placed.append(dataclasses.replace(position, person_pose=(float(spot[0]), float(spot[1]), float(facing))))
+    return tuple(placed)
+
+
+def person(position: CubePosition) -> tuple[Primitive, ...]:
+    """The person standing at ``position.person_pose`` (none if nobody does): legs, torso, arms
+    and head, about 1.75 m tall, facing the cube."""
+    if position.person_pose is None:
+        return ()
+    x, y, yaw = position.person_pose
+    facing = np.array([np.cos(yaw), np.sin(yaw), 0.0])
+    side = np.array([-facing[1], facing[0], 0.0])
+    foot = np.array([x, y, 0.0])
+    parts: list[Primitive] = []
+    for lateral, radius, bottom, top, material in PERSON_LIMBS:
+        base = foot + side * lateral
+        parts.append(Cylinder(base + WORLD_UP * bottom, base + WORLD_UP * top, radius, material))
+    torso = make_transform(Rotation.from_euler("z", yaw), foot + WORLD_UP * PERSON_TORSO_CENTRE_M)
+    parts.append(Box(torso, PERSON_TORSO_HALF_M, Material.CLOTHES))
+    return tuple(parts)
 
 
 def _pillars(scenario: Scenario) -> tuple[Primitive, ...]:

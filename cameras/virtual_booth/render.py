@@ -24,6 +24,7 @@ from cameras.virtual_booth.layout import (
     MARKER_LINE_HALF_WIDTH_M,
     Box,
     CameraDepthError,
+    Curtain,
     Cylinder,
     Material,
     Primitive,
@@ -72,6 +73,10 @@ ALBEDO = {  # linear RGB in [0, 1]
     Material.CUBE: (0.18, 0.62, 0.22),  # HSV hue ~125 deg, saturation ~0.7
     Material.DISTRACTOR: (0.26, 0.60, 0.20),  # a slightly yellower green
     Material.OCCLUDER: (0.05, 0.05, 0.05),  # black cable
+    Material.CURTAIN: (0.36, 0.38, 0.45),  # grey-blue cloth
+    Material.CLOTHES: (0.10, 0.12, 0.22),  # dark blue
+    Material.SKIN: (0.55, 0.38, 0.30),
+    Material.FURNITURE: (0.45, 0.33, 0.22),  # wood
 }
 MARKER_INK = np.array([0.04, 0.04, 0.04])
 # Colour effects (scenario.ColorEffects)
@@ -80,6 +85,13 @@ SRGB_ENCODED_KNEE = 0.04045
 LUMA_WEIGHTS = np.array([0.2126, 0.7152, 0.0722], dtype=np.float32)  # Rec. 709 / sRGB luminance
 EXPOSURE_STRIDE_PX = 4  # auto exposure meters every 4th pixel
 EXPOSURE_GAIN_RANGE = (0.125, 8.0)  # +-3 stops of exposure control
+# A ray through the folds' slab is sampled for the cloth, 8 times if it crosses at most 2 half
+# folds there (a steep view), 32 times otherwise (grazing), then its bracket is halved 12 times
+# (a few micrometres; float32 depth resolves about a micrometre at 2 m).
+CURTAIN_STEEP_HALF_WAVES = 2.0
+CURTAIN_SAMPLES_STEEP = 8
+CURTAIN_SAMPLES_GRAZING = 32
+CURTAIN_BISECTIONS = 12
 SPECULAR_CUTOFF = 1e-5  # a highlight lobe below this share of its peak is left out (< 0.1 level)
 # The face's 2-D coordinates: the two cube axes other than its normal's.
 FACE_TANGENT_AXES = ((1, 2), (1, 2), (0, 2), (0, 2), (0, 1), (0, 1))
@@ -322,7 +334,9 @@ def _intersect(primitive: Primitive, origin: np.ndarray, rays: np.ndarray) -> tu
     """Nearest hit ``t`` (...) (inf for a miss) and face index (...) of rays (3, ...) from ``origin``."""
     if isinstance(primitive, Box):
         return _intersect_box(primitive, origin, rays)
-    t = _intersect_cylinder(primitive, origin, rays)
+    t = _intersect_cylinder(primitive, origin, rays) if isinstance(primitive, Cylinder) else _intersect_curtain(
+        primitive, origin, rays
+    )
     return t, np.zeros(t.shape, dtype=np.int32)
 
 
@@ -376,6 +390,63 @@ def _intersect_cylinder(cylinder: Cylinder, origin: np.ndarray, rays: np.ndarray
     return np.where(hit, t, dtype(np.inf))
 
 
+def _intersect_curtain(curtain: Curtain, origin: np.ndarray, rays: np.ndarray) -> np.ndarray:
+    """First hit of rays (3, ...) from ``origin`` (inside the booth, in front of the cloth) with
+    the folded cloth: each ray crosses the slab the folds fill; it is sampled there for the first
+    sign change of its signed distance to the cloth (more samples where it crosses many folds,
+    at grazing views), and that bracket bisected."""
+    dtype = rays.dtype.type
+    rotation = curtain.world_from_curtain[:3, :3]
+    o = (rotation.T @ (origin - curtain.world_from_curtain[:3, 3])).astype(rays.dtype)
+    d = _rotate(rotation.T, rays).reshape(3, -1)
+    amplitude = dtype(curtain.fold_amplitude_m)
+    wavenumber, phase = dtype(2 * np.pi / curtain.fold_width_m), dtype(curtain.phase_rad)
+    result = np.full(d.shape[1], np.inf, dtype=rays.dtype)
+    towards = np.flatnonzero(d[0] < 0)  # the camera is on the booth's side: only these can hit
+    d = d[:, towards]
+    t_enter = np.maximum((amplitude - o[0]) / d[0], dtype(MIN_HIT_T))
+    t_exit = np.maximum((-amplitude - o[0]) / d[0], dtype(MIN_HIT_T))
+    half_waves = wavenumber * np.abs(d[1]) * (t_exit - t_enter) / dtype(np.pi)
+    for rays_of, samples in ((half_waves <= CURTAIN_STEEP_HALF_WAVES, CURTAIN_SAMPLES_STEEP),
+                             (half_waves > CURTAIN_STEEP_HALF_WAVES, CURTAIN_SAMPLES_GRAZING)):
+        chosen = np.flatnonzero(rays_of)
+        if len(chosen) == 0:
+            continue
+        dx, dy, dz = d[0, chosen], d[1, chosen], d[2, chosen]
+
+        def signed(t: np.ndarray, dx: np.ndarray = dx, dy: np.ndarray = dy) -> np.ndarray:
+            return o[0] + t * dx - amplitude * np.sin(wavenumber * (o[1] + t * dy) + phase)  # > 0: booth side
+
+        enter, span = t_enter[chosen], t_exit[chosen] - t_enter[chosen]
+        low, high = enter.copy(), np.full_like(enter, np.inf)
+        for k in range(1, samples + 1):
+            t = enter + span * dtype(k / samples)
+            crossed = np.isinf(high) & (signed(t) <= 0)
+            high[crossed] = t[crossed]
+            low[crossed] = (enter + span * dtype((k - 1) / samples))[crossed]
+        found = np.isfinite(high)
+        high = np.where(found, high, low)
+        for _ in range(CURTAIN_BISECTIONS):
+            middle = (low + high) / dtype(2)
+            outside = signed(middle) > 0
+            low = np.where(outside, middle, low)
+            high = np.where(outside, high, middle)
+        along, up = o[1] + high * dy, o[2] + high * dz
+        hit = found & (np.abs(along) <= dtype(curtain.half_width_m)) & (up >= 0) & (up <= dtype(curtain.height_m))
+        result[towards[chosen[hit]]] = high[hit]
+    return result.reshape(rays.shape[1:])
+
+
+def _curtain_normals(curtain: Curtain, points: np.ndarray) -> np.ndarray:
+    """Unit normals (3, N), world frame, of the cloth at points (3, N) on it, towards the booth."""
+    rotation = curtain.world_from_curtain[:3, :3].astype(np.float32)
+    along = rotation[:, 1] @ (points - curtain.world_from_curtain[:3, 3].astype(np.float32)[:, None])
+    wavenumber, phase = np.float32(2 * np.pi / curtain.fold_width_m), np.float32(curtain.phase_rad)
+    slope = np.float32(curtain.fold_amplitude_m) * wavenumber * np.cos(wavenumber * along + phase)
+    local = np.stack([np.ones_like(slope), -slope, np.zeros_like(slope)])
+    return rotation @ (local / np.sqrt(1 + slope**2))
+
+
 # --------------------------------------------------------------------------------------------
 # Shading (colour)
 
@@ -410,6 +481,8 @@ def _shade(
         window_points = points[:, r0:r1, c0:c1][:, mask]
         if isinstance(primitive, Cylinder):
             normals[:, r0:r1, c0:c1][:, mask] = _cylinder_normals(primitive, window_points)
+        elif isinstance(primitive, Curtain):
+            normals[:, r0:r1, c0:c1][:, mask] = _curtain_normals(primitive, window_points)
         else:
             faces = surface[mask] - index * FACES_PER_PRIMITIVE
             points_cube = apply_transform(invert_transform(primitive.world_from_box), window_points.T)

@@ -21,7 +21,10 @@ from cameras.errors import ScenarioError
 SCENARIO_DIR = Path(__file__).parent / "scenarios"
 SCENARIO_SUFFIXES = (".toml", ".json")
 PILLARS = 4  # the booth has one pillar per floor corner and one camera per pillar in each row
+PERSON_MIN_DISTANCE_M = 0.45  # a person's body reaches 0.15 m from their centre; the tripod's legs 0.35 m
 CameraModel = Literal["D415", "D435"]
+Orientation = Literal["portrait", "landscape"]
+Side = Literal["+x", "-x", "+y", "-y"]  # a wall of the booth, by the world axis its outward normal points along
 MAX_BASE_DEPTH = 8  # ``base`` chains longer than this are surely a cycle
 
 
@@ -146,6 +149,44 @@ class ColorEffects:
 
 
 @dataclass(frozen=True, slots=True)
+class Occlusion:
+    """What stands between cameras and the cube besides its tripod; all off by default.
+
+    ``person``: someone (the operator) stands beside the cube at every position, ``person_distance_m``
+    (min, max) from its centre in a random direction (drawn per position), so the cameras behind
+    them lose part or all of the cube. ``rods``: vertical stands (a light or microphone stand) of
+    ``rod_radius_m`` fixed in the booth ``rod_distance_m`` (min, max) from its axis, cutting a
+    slice out of the cube in the views they cross.
+    """
+
+    person: bool = False
+    person_distance_m: tuple[float, float] = (0.5, 0.65)
+    rods: int = 0
+    rod_radius_m: float = 0.015
+    rod_distance_m: tuple[float, float] = (0.25, 0.4)
+
+
+@dataclass(frozen=True, slots=True)
+class Walls:
+    """Which booth walls are not the flat default; sides named by their outward axis ("+x", ...).
+
+    ``curtain_sides``: a curtain hangs ``curtain_gap_m`` in front of that wall, from the floor to
+    ``curtain_height_m``, with vertical folds: ``curtain_fold_depth_m`` peak to peak, one fold per
+    ``curtain_fold_width_m`` (not a plane). ``open_sides``: no wall there; the room goes on for
+    ``open_side_distance_m`` beyond it, to a far wall, with furniture in between (far, cluttered
+    background).
+    """
+
+    curtain_sides: tuple[Side, ...] = ()
+    curtain_fold_depth_m: float = 0.05
+    curtain_fold_width_m: float = 0.2
+    curtain_gap_m: float = 0.06
+    curtain_height_m: float = 2.2
+    open_sides: tuple[Side, ...] = ()
+    open_side_distance_m: float = 3.0
+
+
+@dataclass(frozen=True, slots=True)
 class Perturbation:
     """How far each camera's mount is off its nominal pose: up to ``position_m`` per axis and a
     rotation of up to ``angle_deg`` about a random axis."""
@@ -198,12 +239,14 @@ class Scenario:
     ``row_heights_m`` gives the camera height of each row, top row first; ``booth_size_m`` is the
     (x, y) floor size between the pillars' centres. ``camera_model`` sets the device name, serial
     prefix and stereo baseline (D415 55 mm, D435 50 mm); the streams' sizes and fields of view are
-    set in ``depth`` and ``color``.
+    set in ``depth`` and ``color``. ``orientation``: cameras mounted in portrait (image columns run
+    down the world) or landscape (image rows run down).
     """
 
     name: str
     description: str
     camera_model: CameraModel
+    orientation: Orientation
     rows: int
     cameras_per_row: int
     row_heights_m: tuple[float, ...]
@@ -218,6 +261,8 @@ class Scenario:
     hard: HardExtras
     depth_error: DepthError = DepthError()
     color_effects: ColorEffects = ColorEffects()
+    occlusion: Occlusion = Occlusion()
+    walls: Walls = Walls()
 
     @property
     def positions_count(self) -> int:
@@ -307,6 +352,50 @@ class _ColorEffectsModel(_Strict):
         return albedo
 
 
+def _range(values: tuple[float, float]) -> tuple[float, float]:
+    if not 0 <= values[0] <= values[1]:
+        raise ValueError("must be (min, max) with 0 <= min <= max")
+    return values
+
+
+class _OcclusionModel(_Strict):
+    person: bool = False
+    person_distance_m: tuple[float, float] = (0.5, 0.65)
+    rods: int = Field(default=0, ge=0, le=8)
+    rod_radius_m: float = Field(default=0.015, gt=0, lt=0.1)
+    rod_distance_m: tuple[float, float] = (0.25, 0.4)
+
+    @field_validator("person_distance_m")
+    @classmethod
+    def _beside(cls, values: tuple[float, float]) -> tuple[float, float]:
+        values = _range(values)
+        if values[0] < PERSON_MIN_DISTANCE_M:
+            raise ValueError(f"min must be >= {PERSON_MIN_DISTANCE_M} m (clear of the cube and the tripod's legs)")
+        return values
+
+    @field_validator("rod_distance_m")
+    @classmethod
+    def _rods(cls, values: tuple[float, float]) -> tuple[float, float]:
+        return _range(values)
+
+
+class _WallsModel(_Strict):
+    curtain_sides: tuple[Side, ...] = ()
+    curtain_fold_depth_m: float = Field(default=0.05, gt=0, le=0.3)
+    curtain_fold_width_m: float = Field(default=0.2, gt=0.02, le=2)
+    curtain_gap_m: float = Field(default=0.06, ge=0, le=0.3)
+    curtain_height_m: float = Field(default=2.2, gt=0.5, le=2.4)
+    open_sides: tuple[Side, ...] = ()
+    open_side_distance_m: float = Field(default=3.0, ge=0.5, le=20)
+
+    @field_validator("curtain_sides", "open_sides")
+    @classmethod
+    def _distinct(cls, sides: tuple[str, ...]) -> tuple[str, ...]:
+        if len(set(sides)) != len(sides):
+            raise ValueError("names a side twice")
+        return sides
+
+
 class _PerturbationModel(_Strict):
     position_m: float = Field(ge=0, lt=0.2)
     angle_deg: float = Field(ge=0, lt=15)
@@ -347,6 +436,7 @@ class _ScenarioModel(_Strict):
     name: str = Field(min_length=1)
     description: str = ""
     camera_model: CameraModel = "D415"
+    orientation: Orientation = "portrait"
     rows: int = Field(gt=0, lt=10)
     cameras_per_row: int
     row_heights_m: tuple[float, ...]
@@ -361,6 +451,8 @@ class _ScenarioModel(_Strict):
     hard: _HardModel = _HardModel()
     depth_error: _DepthErrorModel = _DepthErrorModel()
     color_effects: _ColorEffectsModel = _ColorEffectsModel()
+    occlusion: _OcclusionModel = _OcclusionModel()
+    walls: _WallsModel = _WallsModel()
 
     @field_validator("cameras_per_row")
     @classmethod
@@ -495,6 +587,7 @@ def _to_scenario(model: _ScenarioModel) -> Scenario:
         name=model.name,
         description=model.description,
         camera_model=model.camera_model,
+        orientation=model.orientation,
         rows=model.rows,
         cameras_per_row=model.cameras_per_row,
         row_heights_m=tuple(model.row_heights_m),
@@ -517,4 +610,6 @@ def _to_scenario(model: _ScenarioModel) -> Scenario:
         hard=HardExtras(**model.hard.model_dump()),
         depth_error=DepthError(**model.depth_error.model_dump()),
         color_effects=ColorEffects(**model.color_effects.model_dump()),
+        occlusion=Occlusion(**model.occlusion.model_dump()),
+        walls=Walls(**model.walls.model_dump()),
     )

@@ -29,6 +29,8 @@ from cameras.virtual_booth import (
     render_true_depth_m,
 )
 from cameras.virtual_booth.layout import (
+    Curtain,
+    Cylinder,
     face_cosines,
     fixed_pattern,
     gloss_map,
@@ -37,7 +39,7 @@ from cameras.virtual_booth.layout import (
     white_balance_gain,
 )
 from cameras.virtual_booth.render import STEREO_BASELINE_M, srgb_decode, srgb_encode
-from cameras.virtual_booth.scenario import ColorEffects, DepthError, Scenario
+from cameras.virtual_booth.scenario import ColorEffects, DepthError, Occlusion, Scenario, Walls
 
 SEED = 7
 TRUTH_TOLERANCE_M = 1e-6
@@ -86,7 +88,7 @@ def test_bundled_scenarios_load() -> None:
 
 
 def test_unknown_scenario_lists_available() -> None:
-    with pytest.raises(ScenarioError, match=r"unknown scenario 'nope'.*depth_shapes, hard, quick, standard"):
+    with pytest.raises(ScenarioError, match=r"unknown scenario 'nope'; available: " + ", ".join(available_scenarios())):
         load_scenario("nope")
 
 
@@ -722,5 +724,135 @@ def test_the_shipped_colour_scenario_switches_every_effect_on() -> None:
 ])
 def test_bad_colour_fields_are_named(tmp_path: Path, text: str, message: str) -> None:
     path = _write(tmp_path, "colour.toml", 'base = "quick"\n' + text)
+    with pytest.raises(ScenarioError, match=message):
+        load_scenario(path)
+
+
+# --------------------------------------------------------------------------------------------
+# Layout and scene variations
+
+
+def _world_points(booth: VirtualBooth, serial: str, position: str) -> tuple[np.ndarray, np.ndarray]:
+    """Every depth pixel's true surface point (N, 3) world metres and its material (N,)."""
+    camera = booth.camera(serial)
+    depth_m = render_true_depth_image_m(booth, serial, position)
+    labels = render_surfaces(booth, serial, position)
+    rows, cols = np.nonzero(np.isfinite(depth_m))
+    points = deproject(camera.depth_intrinsics, np.column_stack([cols, rows]).astype(np.float64), depth_m[rows, cols])
+    return apply_transform(camera.world_from_depth, points), labels[rows, cols]
+
+
+def test_landscape_cameras_have_image_rows_running_down() -> None:
+    booth = build_booth(dataclasses.replace(load_scenario("quick"), orientation="landscape"), SEED)
+    tilt = np.sin(np.radians(booth.scenario.perturbation.angle_deg))
+    for camera in booth.cameras:
+        pose = check_transform(camera.world_from_depth)
+        assert pose[2, 1] < -0.5 and abs(pose[2, 0]) < tilt  # rows run down the world, columns stay level
+
+
+def test_the_partial_view_booth_s_middle_row_sees_three_faces_at_few_positions() -> None:
+    booth = build_booth(load_scenario("partial_views"), SEED)
+    views = booth.ground_truth()["three_face_views"]
+    counts = {c.serial: sum(c.serial in seen for seen in views.values()) for c in booth.cameras}
+    positions = len(booth.positions)
+    for camera in booth.cameras:
+        if camera.row == 2:
+            assert 1 <= counts[camera.serial] <= positions / 3, counts
+        else:
+            assert counts[camera.serial] >= 0.8 * positions, counts
+    middle = booth.scenario.row_heights_m[1]
+    assert any(abs(height - middle) < 0.01 for height in booth.scenario.cube.heights_m)
+
+
+def _curtain_booth(**walls: object) -> VirtualBooth:
+    return build_booth(dataclasses.replace(load_scenario("quick"), walls=Walls(**walls)), SEED)  # type: ignore[arg-type]
+
+
+def test_a_curtain_is_folded_cloth_where_the_wall_was() -> None:
+    booth = _curtain_booth(curtain_sides=("-y",), curtain_fold_depth_m=0.05, curtain_fold_width_m=0.2)
+    (curtain,) = [p for p in booth.static_scene if isinstance(p, Curtain)]
+    cloth = []
+    for camera in booth.cameras:
+        points, materials = _world_points(booth, camera.serial, "h01-c1")
+        cloth.append(points[materials == Material.CURTAIN])
+    points = np.concatenate(cloth)
+    assert len(points) > 20000
+    local = apply_transform(invert_transform(curtain.world_from_curtain), points)
+    np.testing.assert_allclose(local[:, 0], curtain.offset_m(local[:, 1]), atol=2e-5)  # on the cloth
+    assert np.ptp(local[:, 0]) == pytest.approx(0.05, abs=0.002)  # 5 cm folds, peak to peak
+    normal = np.linalg.svd(points - points.mean(axis=0), full_matrices=False)[2][2]
+    assert abs(normal[1]) > 0.999  # hangs along the -y wall, a few cm in front of it
+    flatness_m = np.sqrt(np.mean(((points - points.mean(axis=0)) @ normal) ** 2))
+    assert flatness_m == pytest.approx(0.025 / np.sqrt(2), rel=0.15)  # far from a plane: a sine's RMS
+    wall_y = -(booth.scenario.booth_size_m[1] / 2 + 0.12)
+    assert wall_y + 0.06 - 1e-5 < points[:, 1].min() and points[:, 1].max() < wall_y + 0.06 + 0.05 + 1e-5
+
+
+def test_an_open_side_shows_the_room_beyond() -> None:
+    closed = _curtain_booth()
+    opened = _curtain_booth(open_sides=("+x",), open_side_distance_m=3.0)
+    wall_x, wall_y = np.asarray(closed.scenario.booth_size_m) / 2 + 0.12
+    furniture = far = 0
+    for camera in opened.cameras:
+        points, materials = _world_points(opened, camera.serial, "h02-c1")
+        walls = points[materials == Material.WALL]
+        walls = walls[np.abs(walls[:, 1]) < wall_y - 0.01]  # not the side walls, which go on into the room
+        assert not np.any(np.abs(walls[:, 0] - wall_x) < 0.01)  # no wall where the +x wall was
+        far += int(np.sum(points[:, 0] > wall_x + 0.05))  # the room's floor, walls, ceiling and furniture
+        furniture += int(np.sum(materials == Material.FURNITURE))
+    assert far > 10000 and furniture > 500
+    closed_walls = _world_points(closed, "213622070101", "h02-c1")
+    assert np.any(np.abs(closed_walls[0][closed_walls[1] == Material.WALL][:, 0] - wall_x) < 0.01)
+
+
+def test_a_person_beside_the_cube_hides_it_from_some_cameras() -> None:
+    quick = load_scenario("quick")
+    plain = build_booth(quick, SEED)
+    crowded = build_booth(dataclasses.replace(quick, occlusion=Occlusion(person=True)), SEED)
+    hidden_somewhere = 0
+    for before, position in zip(plain.positions, crowded.positions, strict=True):
+        assert position.person_pose is not None and before.person_pose is None
+        x, y, yaw = position.person_pose
+        offset = np.array([x, y]) - position.world_from_cube[:2, 3]
+        assert 0.5 - 1e-9 <= np.linalg.norm(offset) <= 0.65 + 1e-9 or abs(x) > 0.6 or abs(y) > 0.5  # (walls clip)
+        assert np.linalg.norm(offset) > 0.45
+        assert np.dot([np.cos(yaw), np.sin(yaw)], -offset) == pytest.approx(np.linalg.norm(offset))  # faces it
+        lost = []
+        for camera in plain.cameras[::2]:
+            cube_before = np.sum(render_surfaces(plain, camera.serial, before.name) == Material.CUBE)
+            cube_after = np.sum(render_surfaces(crowded, camera.serial, position.name) == Material.CUBE)
+            assert cube_after <= cube_before
+            lost.append(cube_before - cube_after)
+        hidden_somewhere += max(lost) > 100
+    assert hidden_somewhere >= 2
+    truth = crowded.ground_truth()["scene"]["person_pose"]
+    assert set(truth) == {p.name for p in crowded.positions}
+
+
+def test_stands_near_the_cube_are_fixed_thin_rods() -> None:
+    scenario = dataclasses.replace(load_scenario("quick"), occlusion=Occlusion(rods=2, rod_distance_m=(0.25, 0.4)))
+    booth = build_booth(scenario, SEED)
+    stands = [p for p in booth.static_scene if isinstance(p, Cylinder) and p.material is Material.OCCLUDER]
+    assert len(stands) == 2
+    for stand in stands:
+        assert 0.25 <= np.linalg.norm(stand.start_m[:2]) <= 0.4 and stand.radius_m == 0.015
+
+
+def test_the_shipped_scene_scenarios() -> None:
+    curtain_open = load_scenario("curtain_open")
+    assert curtain_open.walls.curtain_sides == ("-y",) and curtain_open.walls.open_sides == ("+x",)
+    other = load_scenario("other_booth")
+    assert (other.camera_model, other.orientation, other.occlusion.person) == ("D435", "landscape", True)
+    assert other.depth_error == load_scenario("depth_shapes").depth_error and other.color_effects.any
+
+
+@pytest.mark.parametrize(("text", "message"), [
+    ('[walls]\ncurtain_sides = ["-y", "-y"]\n', r"field 'walls\.curtain_sides': names a side twice"),
+    ('[walls]\nopen_sides = ["north"]\n', r"field 'walls\.open_sides\[0\]'"),
+    ("[occlusion]\nperson_distance_m = [0.2, 0.5]\n", r"field 'occlusion\.person_distance_m': min must be >= 0\.45"),
+    ('orientation = "sideways"\n', r"field 'orientation'"),
+])
+def test_bad_scene_fields_are_named(tmp_path: Path, text: str, message: str) -> None:
+    path = _write(tmp_path, "scene.toml", 'base = "quick"\n' + text)
     with pytest.raises(ScenarioError, match=message):
         load_scenario(path)
