@@ -1,4 +1,4 @@
-"""The virtual booth: a scene model and renderer of 12 RealSense D415 cameras with exact truth.
+"""The virtual booth: a scene model and renderer of 12 RealSense D415/D435 cameras with exact truth.
 
 ``load_scenario`` reads what the booth looks like, ``build_booth`` places cameras and cube
 positions for a seed, and ``render_recording`` renders one camera's recording of one position.
@@ -9,7 +9,9 @@ from __future__ import annotations
 from cameras.errors import ScenarioError
 from cameras.virtual_booth.layout import (
     Box,
+    CameraDepthError,
     CubePosition,
+    Curtain,
     Cylinder,
     Material,
     VirtualBooth,
@@ -23,34 +25,44 @@ from cameras.virtual_booth.render import (
     render_true_depth_m,
 )
 from cameras.virtual_booth.scenario import (
+    ColorEffects,
     ColorStream,
     Cube,
+    DepthError,
     DepthStream,
     HardExtras,
     Noise,
+    Occlusion,
     Perturbation,
     Scenario,
     Tripod,
+    Walls,
     available_scenarios,
     load_scenario,
 )
 
 __all__ = [
     "Box",
+    "CameraDepthError",
+    "ColorEffects",
     "ColorStream",
     "Cube",
     "CubePosition",
+    "Curtain",
     "Cylinder",
+    "DepthError",
     "DepthStream",
     "HardExtras",
     "Material",
     "Noise",
+    "Occlusion",
     "Perturbation",
     "Scenario",
     "ScenarioError",
     "Tripod",
     "VirtualBooth",
     "VirtualCamera",
+    "Walls",
     "available_scenarios",
     "build_booth",
     "load_scenario",

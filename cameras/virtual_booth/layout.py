@@ -986,7 +986,10 @@ def _distractors(scenario: Scenario, rng: np.random.Generator) -> list[Primitive
         DISTRACTOR_BOX_HALF_M[2],
     ]
     box_yaw = Rotation.from_euler("z", rng.uniform(-DISTRACTOR_YAW_MAX_DEG, DISTRACTOR_YAW_MAX_DEG), degrees=True)
-    wall_x = rng.choice([-1.0, 1.0]) * (scenario.booth_size_m[0] / 2 + WALL_CLEARANCE_M - TOWEL_HALF_M[0] - TOWEL_GAP_M)
+    wall_side = rng.choice([-1.0, 1.0])
+    if ("+x" if wall_side > 0 else "-x") in scenario.walls.open_sides:
+        wall_side = -wall_side  # the towel hangs on a wall that is there
+    wall_x = wall_side * (scenario.booth_size_m[0] / 2 + WALL_CLEARANCE_M - TOWEL_HALF_M[0] - TOWEL_GAP_M)
     towel_centre = [wall_x, rng.uniform(-TOWEL_SHIFT_M, TOWEL_SHIFT_M), rng.uniform(*TOWEL_HEIGHT_M)]
     return [
         Box(make_transform(box_yaw, box_centre), DISTRACTOR_BOX_HALF_M, Material.DISTRACTOR),
