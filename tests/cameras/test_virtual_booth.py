@@ -856,3 +856,34 @@ def test_bad_scene_fields_are_named(tmp_path: Path, text: str, message: str) -> 
     path = _write(tmp_path, "scene.toml", 'base = "quick"\n' + text)
     with pytest.raises(ScenarioError, match=message):
         load_scenario(path)
+
+
+# --------------------------------------------------------------------------------------------
+# The robustness matrix's rows (bench/test_robustness.py)
+
+
+@pytest.mark.parametrize("size", ["full", "quick"])
+def test_every_robustness_row_is_a_valid_scenario_with_its_shape_alone(tmp_path: Path, size: str) -> None:
+    from bench.test_robustness import ROWS, SHAPE_FIELDS, row_scenario  # noqa: PLC0415
+
+    shapes = load_scenario("depth_shapes").depth_error
+    for base, shape in ROWS:
+        path = tmp_path / f"{base}-{shape}-{size}.json"
+        path.write_text(json.dumps(row_scenario(base, shape, size)), encoding="utf-8")
+        scenario = load_scenario(path)
+        reference = load_scenario(base)
+        assert scenario.rows == reference.rows and scenario.row_heights_m == reference.row_heights_m
+        assert (scenario.depth.width == 424) is (size == "quick")
+        on = {f.name for f in dataclasses.fields(DepthError) if getattr(scenario.depth_error, f.name) != getattr(
+            DepthError(), f.name)}
+        if shape in SHAPE_FIELDS:
+            assert scenario.noise.smooth_error_rms == 0.0
+            assert on and on <= set(SHAPE_FIELDS[shape]) and SHAPE_FIELDS[shape][0] in on
+            amplitude = SHAPE_FIELDS[shape][0]
+            scale = 0.5 if size == "quick" and amplitude == "disparity_offset_px" else 1.0
+            assert getattr(scenario.depth_error, amplitude) == pytest.approx(scale * getattr(shapes, amplitude))
+        elif shape == "own":
+            assert scenario.depth_error == DepthError() and scenario.noise == dataclasses.replace(
+                reference.noise, hole_blob_px=scenario.noise.hole_blob_px)
+        elif shape in ("all", "as_shipped"):
+            assert on >= {"disparity_offset_px", "tilt_rms", "ripple_rms", "bowl_rms", "pattern_rms"}
