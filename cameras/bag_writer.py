@@ -7,6 +7,7 @@ per stream ``info``, ``info/camera_info``, ``image/data``, ``image/metadata`` an
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -19,6 +20,7 @@ from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 from scipy.spatial.transform import Rotation
 
 from calibration.camera_model import Intrinsics
+from cameras.container import LEAD_FRAMES_TOPIC, lead_frames_for, with_lead_frames
 from cameras.errors import RecordingError
 from cameras.realsense_layout import (
     BAG_FILE_VERSION,
@@ -227,11 +229,14 @@ def write_bag(path: Path, recording: Recording, extra_streams: Sequence[VideoStr
     """Write ``recording`` to a new ROS1 bag at ``path`` (lz4 chunks, as librealsense writes them).
 
     ``extra_streams`` adds further image streams (e.g. infrared on sensor 0) as real recordings may
-    carry. Refuses to overwrite an existing file.
+    carry. A short burst gets lead frames so ``rs.pipeline`` playback shows it (``cameras.container``).
+    Refuses to overwrite an existing file.
     """
     if path.exists():
         raise RecordingError(f"{path}: already exists; refusing to overwrite")
     streams = [*_streams(recording), *extra_streams]
+    lead = lead_frames_for(max(len(stream.frames.images) for stream in streams))
+    streams = [dataclasses.replace(stream, frames=with_lead_frames(stream.frames, lead)) for stream in streams]
     writer = Writer(path)
     writer.set_compression(Writer.CompressionFormat.LZ4)
     try:
@@ -245,6 +250,8 @@ def write_bag(path: Path, recording: Recording, extra_streams: Sequence[VideoStr
         for stream in streams:
             _write_stream_description(messages, stream)
         _write_option(messages, "sensor_0", "Depth Units", recording.depth_scale, DEPTH_UNITS_DESCRIPTION)
+        if lead:
+            messages.put(LEAD_FRAMES_TOPIC, "std_msgs/msg/UInt32", STATIC_TIME_NS, data=lead)
         _write_frames(messages, streams)
         writer.close()
     except BaseException:

@@ -6,12 +6,17 @@ device would, so the file is exactly what SDK 2.59 produces. pyrealsense2 is imp
 
 from __future__ import annotations
 
+import contextlib
+import dataclasses
+import sqlite3
+import time
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from calibration.camera_model import Distortion, Intrinsics
+from cameras.container import LEAD_FRAMES_TOPIC, cdr_uint32, lead_frames_for, with_lead_frames
 from cameras.errors import RecordingError
 from cameras.realsense_layout import COLOR_SENSOR_NAME, DEPTH_SENSOR_NAME
 from cameras.recording import Recording, StreamFrames
@@ -58,21 +63,21 @@ def _push(
     sensor: Any,
     profile: Any,
     frames: StreamFrames,
+    index: int,
     bytes_per_pixel: int,
     depth_scale: float | None,
     keep_alive: list[np.ndarray],
 ) -> None:
-    domain = getattr(rs.timestamp_domain, frames.timestamp_domain)
-    for image, stamp_ms, number in zip(frames.images, frames.timestamps_ms, frames.frame_numbers, strict=True):
-        pixels = np.ascontiguousarray(image)
-        keep_alive.append(pixels)  # the SDK reads the buffer after on_video_frame returns
-        frame = rs.software_video_frame()
-        frame.pixels, frame.bpp, frame.stride = pixels, bytes_per_pixel, pixels.shape[1] * bytes_per_pixel
-        frame.timestamp, frame.domain, frame.frame_number = stamp_ms, domain, number
-        frame.profile = profile.as_video_stream_profile()
-        if depth_scale is not None:
-            frame.depth_units = depth_scale
-        sensor.on_video_frame(frame)
+    pixels = np.ascontiguousarray(frames.images[index])
+    keep_alive.append(pixels)  # the SDK reads the buffer after on_video_frame returns
+    frame = rs.software_video_frame()
+    frame.pixels, frame.bpp, frame.stride = pixels, bytes_per_pixel, pixels.shape[1] * bytes_per_pixel
+    frame.timestamp, frame.frame_number = frames.timestamps_ms[index], frames.frame_numbers[index]
+    frame.domain = getattr(rs.timestamp_domain, frames.timestamp_domain)
+    frame.profile = profile.as_video_stream_profile()
+    if depth_scale is not None:
+        frame.depth_units = depth_scale
+    sensor.on_video_frame(frame)
 
 
 def _software_device(rs: Any, recording: Recording) -> Any:
@@ -93,10 +98,15 @@ def _software_device(rs: Any, recording: Recording) -> Any:
 def write_db3(path: Path, recording: Recording) -> None:
     """Write ``recording`` to a new ``.db3`` at ``path`` through librealsense's recorder.
 
+    A short burst gets lead frames so ``rs.pipeline`` playback shows it (``cameras.container``).
     Refuses to overwrite an existing file.
     """
     if path.exists():
         raise RecordingError(f"{path}: already exists; refusing to overwrite")
+    lead = lead_frames_for(len(recording.depth.images))
+    recording = dataclasses.replace(
+        recording, depth=with_lead_frames(recording.depth, lead),
+        color=with_lead_frames(recording.color, lead) if recording.color is not None else None)
     rs = _rs()
     device = _software_device(rs, recording)
     depth_sensor = device.add_sensor(DEPTH_SENSOR_NAME)
@@ -135,11 +145,36 @@ def write_db3(path: Path, recording: Recording) -> None:
         for sensor, profile, *_ in sensors:
             sensor.open(profile)
             sensor.start(lambda frame: None)
-        for sensor, profile, frames, bytes_per_pixel, scale in sensors:
-            _push(rs, sensor, profile, frames, bytes_per_pixel, scale, keep_alive)
+        # frames in device-time order across the sensors and paced as a camera delivers them: the
+        # recorder stamps each message on arrival, and rs.pipeline playback replays those stamps,
+        # so frames pushed at once (or all depth, then all colour) give it no frameset
+        events = sorted((frames.timestamps_ms[index], order, index) for order, (_, _, frames, _, _) in
+                        enumerate(sensors) for index in range(len(frames.images)))
+        start_s, first_ms = time.monotonic(), events[0][0] if events else 0.0
+        for stamp_ms, order, index in events:
+            time.sleep(max(0.0, (stamp_ms - first_ms) / 1000.0 - (time.monotonic() - start_s)))
+            sensor, profile, frames, bytes_per_pixel, scale = sensors[order]
+            _push(rs, sensor, profile, frames, index, bytes_per_pixel, scale, keep_alive)
         for sensor, *_ in sensors:
             sensor.stop()
             sensor.close()
         del recorder  # the recorder finalises the file when it is released
     except RuntimeError as error:
         raise RecordingError(f"{path}: librealsense recorder failed: {error}") from error
+    if lead:
+        _mark_lead_frames(path, lead)
+
+
+def _mark_lead_frames(path: Path, lead: int) -> None:
+    """Add the lead-frame count to the finished file, as a topic of its own (librealsense ignores it)."""
+    try:
+        with contextlib.closing(sqlite3.connect(path, isolation_level=None)) as database:
+            database.execute("BEGIN IMMEDIATE")
+            topic = database.execute(
+                "INSERT INTO topics (name, type, serialization_format, offered_qos_profiles) VALUES (?, ?, ?, '')",
+                (LEAD_FRAMES_TOPIC, "std_msgs/msg/UInt32", "cdr")).lastrowid
+            database.execute("INSERT INTO messages (topic_id, timestamp, data) VALUES (?, 0, ?)",
+                             (topic, cdr_uint32(lead)))
+            database.execute("COMMIT")
+    except sqlite3.Error as error:
+        raise RecordingError(f"{path}: could not mark its {lead} lead frames: {error}") from error

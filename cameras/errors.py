@@ -19,6 +19,19 @@ class BoothConfigError(CameraError):
     """Raised when booth.toml is missing, malformed or has an invalid or unknown key (named)."""
 
 
+class HeightUnavailableError(CameraError):
+    """Raised when a simulated booth (recordings, virtual) cannot serve a cube height: it holds no
+    capture of it, or has served every one; ``height`` names it (1 is h01)."""
+
+    def __init__(self, height: int, message: str) -> None:
+        super().__init__(height, message)
+        self.height = height
+        self.message = message
+
+    def __str__(self) -> str:
+        return self.message
+
+
 class CameraDeviceError(CameraError):
     """Raised (or reported in a capture's results) when one named camera fails; ``serial`` names it.
 

@@ -119,7 +119,7 @@ def inspect_recording(path: Path) -> RecordingSummary:
     path = Path(path)
     if not path.is_file() or path.suffix not in RECORDING_SUFFIXES:
         raise RecordingError(f"{path}: no such .bag or .db3 recording")
-    file_version, _ = container_facts(path)
+    file_version = container_facts(path).file_version
     rs = rs_module()
     device, playback = load_playback_device(rs, path)
     pairs = [(sensor, profile) for sensor in device.query_sensors() for profile in sensor.get_stream_profiles()]

@@ -33,6 +33,7 @@ from cameras.errors import (
     CameraError,
     CameraUnavailableError,
     FrameTimeoutError,
+    HeightUnavailableError,
 )
 from cameras.recording import DeviceInfo, Recording, StreamFrames
 
@@ -396,10 +397,12 @@ class SimulatedBooth:
             raise CameraError(f"{self.name} backend: a burst needs at least one frame, not {frames}")
         captures = self._captures_of(height)
         if not captures:
-            raise CameraError(f"{self.name} backend: no captures of height {height} (h{height:02d}-c<K>)")
+            raise HeightUnavailableError(height, f"{self.name} backend: no captures of height {height} "
+                                         f"(h{height:02d}-c<K>)")
         used = self._used.get(height, 0)
         if used >= len(captures):
-            raise CameraError(f"{self.name} backend: all {len(captures)} captures of height {height} are used")
+            raise HeightUnavailableError(height, f"{self.name} backend: all {len(captures)} captures of height "
+                                         f"{height} are used")
         self._used[height] = used + 1
         self._bursts += 1
         targets = tuple(serials) if serials is not None else self._booth.serials

@@ -8,6 +8,7 @@ crash the process on rare files, so ``read_recordings`` reads in worker processe
 
 from __future__ import annotations
 
+import dataclasses
 import faulthandler
 import multiprocessing
 import time
@@ -172,6 +173,18 @@ def play_stream(
     )
 
 
+def burst_of(path: Path, frames: StreamFrames, lead_frames: int) -> StreamFrames:
+    """A stream without the lead frames our writers put before the burst (``cameras.container``)."""
+    if lead_frames == 0:
+        return frames
+    if lead_frames >= len(frames.images):
+        raise RecordingError(f"{path}: the file says {lead_frames} lead frames, but a stream holds only "
+                             f"{len(frames.images)} frames")
+    return dataclasses.replace(frames, images=frames.images[lead_frames:],
+                               timestamps_ms=frames.timestamps_ms[lead_frames:],
+                               frame_numbers=frames.frame_numbers[lead_frames:])
+
+
 def load_playback_device(rs: Any, path: Path) -> tuple[Any, Any]:
     """Open a recording as a librealsense playback device in non-real-time mode.
 
@@ -214,7 +227,8 @@ def read_recording(path: Path) -> Recording:
         raise RecordingError(f"{path}: no such recording")
     if path.suffix not in RECORDING_SUFFIXES:
         raise RecordingError(f"{path}: not a RealSense recording (expected {' or '.join(RECORDING_SUFFIXES)})")
-    _, counts = container_facts(path)  # first: a container rosbags or sqlite refuses never reaches librealsense
+    facts = container_facts(path)  # first: a container rosbags or sqlite refuses never reaches librealsense
+    counts = facts.frame_counts
     rs = rs_module()
     device, playback = load_playback_device(rs, path)
     # librealsense raises RuntimeError on what a damaged file lacks (e.g. "Requested extrinsics are not
@@ -226,10 +240,12 @@ def read_recording(path: Path) -> Recording:
         if depth is None:
             raise RecordingError(f"{path}: has no z16 depth stream")
         color = _find_profile(sensors, rs.stream.color, _COLOR_CONVERSIONS)
-        depth_frames = play_stream(rs, path, playback, *depth, expected=counts.get(stream_key(depth[1])))
-        color_frames = (
-            play_stream(rs, path, playback, *color, expected=counts.get(stream_key(color[1]))) if color else None
-        )
+        played = play_stream(rs, path, playback, *depth, expected=counts.get(stream_key(depth[1])))
+        depth_frames = burst_of(path, played, facts.lead_frames)
+        color_frames = None
+        if color:
+            played = play_stream(rs, path, playback, *color, expected=counts.get(stream_key(color[1])))
+            color_frames = burst_of(path, played, facts.lead_frames)
         return Recording(
             device=device_info(rs, device),
             depth_scale=float(depth[0].as_depth_sensor().get_depth_scale()),

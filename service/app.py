@@ -18,11 +18,14 @@ from fastapi import FastAPI
 from starlette.middleware.cors import CORSMiddleware
 
 from cameras.interface import CameraBackend
+from service import systemd
+from service.api_docs import add_api_docs
 from service.context import ServiceContext, build_context, check_credentials, recover
 from service.middleware import BodyLimitMiddleware, HotPathMiddleware
 from service.nightly import NightlyScheduler, start_night
 from service.operator_page import mount_operator_page
 from service.problems import add_problem_handlers
+from service.readiness import SCHEDULER_TASK, WORKER_TASK, watchdog_loop
 from service.routes import ROUTERS
 from service.routes.extrinsics import serve_current_fast
 from service.settings import Settings
@@ -53,11 +56,14 @@ def _lifespan(context_factory: Callable[[], ServiceContext], start_worker: bool,
             await asyncio.to_thread(context.backend.open)
             recover(context)
             if start_worker:
-                context.tasks.append(asyncio.create_task(context.worker.run(stop)))
+                context.tasks.append(asyncio.create_task(context.worker.run(stop), name=WORKER_TASK))
             if start_scheduler and context.schedule is not None:
                 scheduler = NightlyScheduler(context.schedule, context.settings.nightly_grace_s, context.store,
                                              lambda slot: start_night(context, slot))
-                context.tasks.append(asyncio.create_task(scheduler.run(stop)))
+                context.tasks.append(asyncio.create_task(scheduler.run(stop), name=SCHEDULER_TASK))
+            watchdog_s = systemd.watchdog_interval_s()
+            if watchdog_s is not None:  # run by systemd with WatchdogSec=
+                context.tasks.append(asyncio.create_task(watchdog_loop(context, watchdog_s, stop), name="watchdog"))
             yield
         finally:
             await _stop_tasks(context, stop)
@@ -74,7 +80,7 @@ def create_app(settings: Settings, *, backend: CameraBackend | None = None, star
     leaves jobs queued (tests run them with ``app.state.context.worker.run_burst()``).
     """
     factory = context_factory or (lambda: build_context(settings, backend))
-    app = FastAPI(title="Booth calibration service", version="1", docs_url="/docs",
+    app = FastAPI(title="Booth calibration service", version="1", docs_url=None, redoc_url=None,
                   lifespan=_lifespan(factory, start_worker, start_scheduler),
                   description="Capture the calibration cube, calibrate the booth's cameras, publish versioned "
                               "extrinsics. Every /api route but GET /api/health needs `Authorization: Bearer`.")
@@ -82,6 +88,7 @@ def create_app(settings: Settings, *, backend: CameraBackend | None = None, star
     add_problem_handlers(app)
     for router in ROUTERS:
         app.include_router(router)
+    add_api_docs(app)
     if settings.cors_origins:
         app.add_middleware(CORSMiddleware, allow_origins=settings.cors_origins, allow_methods=["*"],
                            allow_headers=["Authorization", "Content-Type", "Idempotency-Key", "If-None-Match"])

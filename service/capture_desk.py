@@ -6,6 +6,7 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import json
+import logging
 import sqlite3
 import threading
 import uuid
@@ -26,7 +27,7 @@ from cameras.capture import (
     free_bytes,
     recover_session,
 )
-from cameras.errors import CameraError, CaptureError
+from cameras.errors import CameraError, CaptureError, HeightUnavailableError
 from cameras.isolation import IsolatedPool
 from cameras.recording_set import GROUND_TRUTH_FILE
 from service.errors import (
@@ -41,6 +42,7 @@ from service.previews import Preview, PreviewTap, render_preview
 from service.simulated_booth import simulated_ground_truth
 from service.store import IdempotentRequest, NotFoundError, SessionRecord, Store
 
+logger = logging.getLogger(__name__)
 LIVE_PREVIEW_HEIGHT = 0  # the live booth ignores the height of a capture
 PREVIEW_FRAMES = 1
 PREVIEW_WAIT_S = 2.0  # a live preview waits this long for another camera's preview before showing the last frame
@@ -171,6 +173,8 @@ class CaptureDesk:
             try:
                 return self._record(session_id, folder, height, capture_id, request)
             except Exception as error:
+                logger.warning("capture of height %s for session %s failed: %s", height, session_id, error,
+                               extra={"session_id": session_id, "capture_id": capture_id})
                 with contextlib.suppress(sqlite3.Error):  # a full database: start-up recovery ends it instead
                     self.store.add_event("capture", {"session_id": session_id, "height": height, "status": "failed",
                                                      "capture_id": capture_id, "error": str(error)})
@@ -195,6 +199,13 @@ class CaptureDesk:
             if isinstance(error, sqlite3.Error) and error.sqlite_errorcode == sqlite3.SQLITE_FULL:
                 raise self._database_full(height, error, "the capture's files were removed") from error
             raise
+        where = {"session_id": session_id, "position": result.position, "capture_id": capture_id}
+        for camera in cameras:
+            if camera["error"]:
+                logger.warning("camera %s missed %s: %s", camera["serial"], result.position, camera["error"],
+                               extra={**where, "serial": camera["serial"]})
+        logger.info("captured %s for session %s: %d cameras written, %d failed, %.1f s", result.position, session_id,
+                    len(result.written), len(result.failed), result.elapsed_s, extra=where)
         return body
 
     def _database_full(self, height: int, error: sqlite3.Error, outcome: str) -> CaptureStorageError:
@@ -210,7 +221,7 @@ class CaptureDesk:
             if isinstance(error.result, PositionCapture):
                 return error.result  # some cameras failed: the summary says which and why
             raise CaptureFailedError(str(error)) from error
-        except CaptureStorageError:
+        except (CaptureStorageError, HeightUnavailableError):
             raise
         except CameraError as error:
             raise CaptureFailedError(str(error)) from error

@@ -259,10 +259,17 @@ def _service_command(run: Callable[[argparse.Namespace], int]) -> Callable[[argp
     return handler
 
 
-def _service_settings(args: argparse.Namespace) -> Settings:
-    from service.settings import load_settings  # noqa: PLC0415
+def _add_config(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--config", metavar="FILE", help="settings file (TOML; default: the one BOOTH_SETTINGS_FILE "
+                        "names, else /etc/booth/service.toml when it exists)")
 
+
+def _service_settings(args: argparse.Namespace) -> Settings:
+    from service.settings import load_settings, settings_file_for  # noqa: PLC0415
+
+    config = getattr(args, "config", None)
     return load_settings(
+        settings_file=settings_file_for(Path(config) if config else None),
         data_dir=Path(args.data) if getattr(args, "data", None) else None,
         playback_dir=Path(args.playback) if getattr(args, "playback", None) else None,
         host=getattr(args, "host", None),
@@ -281,8 +288,9 @@ def _add_serve(commands: argparse._SubParsersAction) -> None:
         "serve",
         help="run the capture-and-calibrate service (REST API, worker, nightly scheduler)",
         description="Serve the booth: live cameras from booth.toml, or a recording set with --playback. "
-        "Settings also come from BOOTH_* environment variables and the TOML file named by BOOTH_SETTINGS_FILE.",
+        "Settings also come from BOOTH_* environment variables and a TOML file (--config).",
     )
+    _add_config(parser)
     parser.add_argument("--playback", metavar="DIR", help="serve this recording set as the booth")
     parser.add_argument("--data", metavar="DIR", help="data folder: database, sessions, versions (default: booth-data)")
     parser.add_argument("--host", metavar="H", help="address to listen on (default: 127.0.0.1)")
@@ -318,6 +326,7 @@ def _add_token(commands: argparse._SubParsersAction) -> None:
     create.add_argument("--role", required=True, choices=["reader", "operator", "admin"])
     create.add_argument("--data", metavar="DIR", help="data folder (default: booth-data)")
     create.add_argument("--name", default="", help="a note saying whose token it is")
+    _add_config(create)
     create.set_defaults(handler=_service_command(_token_create))
 
 
@@ -338,6 +347,7 @@ def _add_recalibrate(commands: argparse._SubParsersAction) -> None:
     )
     parser.add_argument("--playback", metavar="DIR", help="use this recording set as the booth")
     parser.add_argument("--data", metavar="DIR", help="data folder (default: booth-data)")
+    _add_config(parser)
     parser.set_defaults(handler=_service_command(_recalibrate))
 
 
@@ -386,6 +396,7 @@ def _add_backup(commands: argparse._SubParsersAction) -> None:
     )
     backup.add_argument("archive", metavar="ARCHIVE", help="the .tar.gz to write (must not exist)")
     backup.add_argument("--data", metavar="DIR", help="data folder (default: booth-data)")
+    _add_config(backup)
     backup.set_defaults(handler=_service_command(_backup))
     restore = commands.add_parser(
         "restore", help="restore a backup into the data folder (stop the service first)",
@@ -394,6 +405,7 @@ def _add_backup(commands: argparse._SubParsersAction) -> None:
     )
     restore.add_argument("archive", metavar="ARCHIVE", help="a .tar.gz written by `booth backup`")
     restore.add_argument("--data", metavar="DIR", help="data folder (default: booth-data)")
+    _add_config(restore)
     restore.set_defaults(handler=_service_command(_restore))
 
 

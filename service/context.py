@@ -61,6 +61,7 @@ def worker_config(settings: Settings) -> WorkerConfig:
         method=settings.method or DEFAULT_METHOD, auto_publish=settings.auto_publish,
         margins=GateMargins(settings.gate_margin_mm, settings.gate_margin_deg),
         drift_threshold_mm=settings.drift_threshold_mm, drift_threshold_deg=settings.drift_threshold_deg,
+        log_format=str(settings.log_format),
     )
 
 

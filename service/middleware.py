@@ -3,11 +3,11 @@
 from __future__ import annotations
 
 from collections.abc import Callable
-from http import HTTPStatus
 from typing import Any
 
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
+from service.problem_types import BODY_TOO_LARGE
 from service.problems import problem
 
 EXTRINSICS_PATH = "/api/extrinsics"
@@ -52,7 +52,7 @@ class BodyLimitMiddleware:
         await self.app(scope, limited_receive, guarded_send)
 
     async def _refuse(self, scope: Scope, receive: Receive, send: Send) -> None:
-        response = problem(HTTPStatus.REQUEST_ENTITY_TOO_LARGE,
+        response = problem(BODY_TOO_LARGE,
                            f"the request body is larger than {self.max_bytes} bytes", scope.get("path", ""))
         await response(scope, receive, send)
 

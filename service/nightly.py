@@ -22,14 +22,20 @@ missed while the service was down is caught up when it starts within ``nightly_g
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import dataclasses
 import logging
+import os
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
-from datetime import date, datetime, time, timedelta
+from datetime import UTC, datetime, tzinfo
+from pathlib import Path
 from typing import TYPE_CHECKING, Any
+from zoneinfo import ZoneInfo, ZoneInfoNotFoundError
 
 import numpy as np
+from croniter import CroniterBadCronError, croniter
+from scipy.spatial.transform import Rotation
 
 from calibration.camera_model import Intrinsics
 from calibration.cube_symmetry import nearest_symmetry, resolve_labelling, symmetry_transforms
@@ -56,10 +62,12 @@ MIN_OTHERS = 2  # a camera's drift needs at least this many other cameras on the
 UNCHANGED_MM = 0.01  # a pose this close to the session's needs no correction of its old observations
 UNCHANGED_DEG = 0.001
 SCHEDULER_MAX_SLEEP_S = 60.0  # the scheduler re-reads the clock at least this often (clock changes, DST)
-CRON_SEARCH_DAYS = 400  # a cron expression that matches no day in this long is an error
 GLOBAL_METHOD = "global"  # the pipeline's refined method; anything else re-solves with the paper's graph
 NIGHTLY_PREFIX = "night"  # tonight's positions are renamed night-<name> beside the session's
-CRON_FIELDS = (("minute", 0, 59), ("hour", 0, 23), ("day of month", 1, 31), ("month", 1, 12), ("day of week", 0, 7))
+CRON_FIELD_NAMES = ("minute", "hour", "day of month", "month", "day of week")  # croniter's seconds: not offered
+CRON_FIELD_COUNT = len(CRON_FIELD_NAMES)
+CRON_MACROS = ("@yearly", "@annually", "@monthly", "@weekly", "@daily", "@midnight", "@hourly")
+LOCALTIME = Path("/etc/localtime")
 
 
 class CronError(ServiceError, ValueError):
@@ -72,93 +80,78 @@ class CronError(ServiceError, ValueError):
 
 @dataclass(frozen=True, slots=True)
 class CronSchedule:
-    """A parsed 5-field cron expression (minute hour day-of-month month day-of-week), local time."""
+    """A cron expression (``minute hour day-of-month month day-of-week``, names like ``MON`` or ``JAN``,
+    or a macro like ``@daily``) evaluated by croniter in the local time of the datetimes it is given."""
 
-    minutes: frozenset[int]
-    hours: frozenset[int]
-    days: frozenset[int]
-    months: frozenset[int]
-    weekdays: frozenset[int]  # 0 = Sunday
-    any_day: bool
-    any_weekday: bool
-
-    def matches_day(self, day: date) -> bool:
-        if day.month not in self.months:
-            return False
-        weekday = (day.weekday() + 1) % 7
-        if self.any_day or self.any_weekday:
-            return (self.any_day or day.day in self.days) and (self.any_weekday or weekday in self.weekdays)
-        return day.day in self.days or weekday in self.weekdays  # cron: either restriction matches
-
-    def times(self) -> list[time]:
-        return sorted(time(hour, minute) for hour in self.hours for minute in self.minutes)
+    expression: str
 
     def previous(self, now: datetime) -> datetime:
         """The latest slot at or before ``now`` (aware, local time)."""
-        for offset in range(CRON_SEARCH_DAYS):
-            day = now.date() - timedelta(days=offset)
-            if not self.matches_day(day):
-                continue
-            for slot_time in reversed(self.times()):
-                slot = datetime.combine(day, slot_time, tzinfo=now.tzinfo)
-                if slot <= now:
-                    return slot
-        raise CronError("the cron expression matches no time in the last 400 days")
+        if self._matches(now):
+            return now.replace(second=0, microsecond=0)
+        return croniter(self.expression, now).get_prev(datetime)
 
     def next(self, now: datetime) -> datetime:
         """The first slot after ``now``."""
-        for offset in range(CRON_SEARCH_DAYS):
-            day = now.date() + timedelta(days=offset)
-            if not self.matches_day(day):
-                continue
-            for slot_time in self.times():
-                slot = datetime.combine(day, slot_time, tzinfo=now.tzinfo)
-                if slot > now:
-                    return slot
-        raise CronError("the cron expression matches no time in the next 400 days")
+        return croniter(self.expression, now).get_next(datetime)
 
-
-def _field_values(text: str, name: str, low: int, high: int) -> frozenset[int]:
-    values: set[int] = set()
-    for part in text.split(","):
-        body, _, step_text = part.partition("/")
-        try:
-            step = int(step_text) if step_text else 1
-            if body == "*":
-                start, end = low, high
-            elif "-" in body:
-                start, end = (int(v) for v in body.split("-", 1))
-            else:
-                start = end = int(body)
-        except ValueError as error:
-            raise CronError(f"cron {name} field {text!r}: not a number, range, list or step") from error
-        if step < 1 or not low <= start <= end <= high:
-            raise CronError(f"cron {name} field {text!r}: values must lie in {low}-{high}")
-        values.update(range(start, end + 1, step))
-    return frozenset(values)
+    def _matches(self, now: datetime) -> bool:
+        return bool(croniter.match(self.expression, now.replace(second=0, microsecond=0)))
 
 
 def parse_cron(expression: str) -> CronSchedule:
-    """Parse ``minute hour day-of-month month day-of-week`` (``*``, lists, ranges, ``/step``)."""
-    parts = expression.split()
-    if len(parts) != len(CRON_FIELDS):
+    """Check a cron expression: 5 fields or one of the macros (``@daily``, ``@weekly``, ...)."""
+    text = " ".join(expression.split())
+    if text.startswith("@"):
+        if text not in CRON_MACROS:
+            raise CronError(f"cron {expression!r}: unknown macro (use one of {', '.join(CRON_MACROS)})")
+    elif len(text.split()) != CRON_FIELD_COUNT:
         raise CronError(f"cron {expression!r}: needs 5 fields (minute hour day-of-month month day-of-week)")
-    minutes, hours, days, months, weekdays = (
-        _field_values(text, name, low, high) for text, (name, low, high) in zip(parts, CRON_FIELDS, strict=True)
-    )
-    return CronSchedule(minutes, hours, days, months, frozenset(d % 7 for d in weekdays),
-                        any_day=parts[2] == "*", any_weekday=parts[4] == "*")
+    try:
+        croniter(text)
+    except (CroniterBadCronError, ValueError) as error:
+        raise CronError(f"cron {expression!r}: {_bad_field(text) or error}") from error
+    return CronSchedule(text)
+
+
+def _bad_field(text: str) -> str:
+    """Which field of a 5-field expression croniter refuses, to name it ("" when none alone is)."""
+    parts = text.split()
+    for index, name in enumerate(CRON_FIELD_NAMES if len(parts) == CRON_FIELD_COUNT else ()):
+        alone = " ".join(part if other == index else "*" for other, part in enumerate(parts))
+        try:
+            croniter(alone)
+        except (CroniterBadCronError, ValueError):
+            return f"the {name} field {parts[index]!r} is not a valid value, list, range or step"
+    return ""
 
 
 def slot_key(slot: datetime) -> str:
-    """The key a night is claimed by: its scheduled local time, to the minute, with the UTC offset."""
-    return slot.isoformat(timespec="minutes")
+    """The key a night is claimed by: its scheduled local wall-clock time, to the minute, without the
+    UTC offset, so the hour the clock repeats when summer time ends is still one night."""
+    return slot.replace(tzinfo=None).isoformat(timespec="minutes")
 
 
 def due_slot(schedule: CronSchedule, now: datetime, grace_s: float) -> datetime | None:
     """The slot to run now: the latest one at or before ``now`` if it is at most ``grace_s`` old."""
     slot = schedule.previous(now)
-    return slot if (now - slot).total_seconds() <= grace_s else None
+    return slot if now.timestamp() - slot.timestamp() <= grace_s else None  # real seconds, also across DST
+
+
+def local_now() -> datetime:
+    """Now, in the system's time zone with its daylight-saving rules (``/etc/localtime``, or ``$TZ``)."""
+    return datetime.now(_local_zone())
+
+
+def _local_zone() -> tzinfo:
+    name = os.environ.get("TZ", "").removeprefix(":")
+    with contextlib.suppress(ValueError, OSError, ZoneInfoNotFoundError):
+        if name:
+            return ZoneInfo(name)
+        with LOCALTIME.open("rb") as file:
+            return ZoneInfo.from_file(file, key="localtime")
+    zone = datetime.now().astimezone().tzinfo  # a fixed offset: right except across a change of offset
+    return zone if zone is not None else UTC
 
 
 # --------------------------------------------------------------------------------------------
@@ -234,11 +227,11 @@ def drifted(drift: Mapping[str, CameraDrift], threshold_mm: float, threshold_deg
 
 
 def _mean_pose(poses: np.ndarray) -> np.ndarray:
-    """Chordal mean (4, 4) of poses (N, 4, 4) already in one cube labelling."""
-    u, _, vt = np.linalg.svd(poses[:, :3, :3].sum(axis=0))
-    rotation = u @ np.diag([1.0, 1.0, np.sign(np.linalg.det(u @ vt))]) @ vt
+    """Mean (4, 4) of poses (N, 4, 4) already in one cube labelling: SciPy's rotation mean (the
+    chordal L2 mean) and the mean translation."""
     mean = np.eye(4)
-    mean[:3, :3], mean[:3, 3] = rotation, poses[:, :3, 3].mean(axis=0)
+    mean[:3, :3] = Rotation.from_matrix(poses[:, :3, :3]).mean().as_matrix()
+    mean[:3, 3] = poses[:, :3, 3].mean(axis=0)
     return mean
 
 
@@ -445,6 +438,8 @@ def _record_night(store: Store, slot: str, status: str, action: str, reason: str
         return
     store.update_night(slot, status=status, action=action, reason=reason, details=details, version=version,
                        finished_at=utc_now())
+    logger.log(logging.WARNING if status == "failed" else logging.INFO, "nightly %s %s, %s: %s", slot, status,
+               action, reason, extra={"slot": slot, "version": version})
     store.add_event("nightly", {"slot": slot, "status": status, "action": action, "reason": reason,
                                 "version": version})
 
@@ -459,6 +454,7 @@ def start_night(context: ServiceContext, slot: str) -> NightlyRunRecord | None:
     if not store.claim_night(slot):
         return None
     store.add_event("nightly", {"slot": slot, "status": "running", "action": "capturing"})
+    logger.info("nightly %s started: capturing the parked cube", slot, extra={"slot": slot})
     skip = _precondition(context)
     if skip is not None:
         _record_night(store, slot, "skipped", "none", skip, {}, None)
@@ -519,7 +515,7 @@ class NightlyScheduler:
         self.grace_s = grace_s
         self.store = store
         self.start = start
-        self.clock = clock or (lambda: datetime.now().astimezone())
+        self.clock = clock or local_now
 
     def tick(self) -> str | None:
         """Start the due slot if no process has run it yet; returns the slot started (or None)."""
@@ -531,7 +527,7 @@ class NightlyScheduler:
 
     def seconds_to_next(self) -> float:
         now = self.clock()
-        return min(SCHEDULER_MAX_SLEEP_S, max(0.0, (self.schedule.next(now) - now).total_seconds()))
+        return min(SCHEDULER_MAX_SLEEP_S, max(0.0, self.schedule.next(now).timestamp() - now.timestamp()))
 
     async def run(self, stop: asyncio.Event) -> None:
         """Tick now (catch-up) and at every slot until ``stop``; the night runs in a thread.

@@ -12,7 +12,9 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from service.auth import Principal
 from service.pipeline import METHODS
+from service.problem_types import BLANK, PROBLEM_TYPES, types_for_status
 from service.publishing import VersionDiff
+from service.readiness import Readiness
 from service.store import (
     CurrentRecord,
     EventRecord,
@@ -62,6 +64,24 @@ class Health(BaseModel):
     status: Literal["ok"] = "ok"
     current_version: int | None
     booth: str
+
+
+class CheckOut(BaseModel):
+    name: str = Field(description="camera_process, worker, scheduler, database or disk")
+    ok: bool
+    detail: str
+
+
+class ReadinessOut(BaseModel):
+    """Whether the service can do its work now (200) or not (503), and each check's finding."""
+
+    ready: bool
+    checks: list[CheckOut]
+
+    @classmethod
+    def of(cls, readiness: Readiness) -> ReadinessOut:
+        return cls(ready=readiness.ready, checks=[CheckOut(name=str(check.name), ok=check.ok, detail=check.detail)
+                                                  for check in readiness.checks])
 
 
 class BoothOut(BaseModel):
@@ -327,7 +347,9 @@ class Page(BaseModel, Generic[Item]):
 class Problem(BaseModel):
     """An error as every route answers it: RFC 9457 ``application/problem+json``."""
 
-    type: str = "about:blank"
+    type: str = Field("about:blank", description="the kind of problem: a `/problems/<slug>` reference (its page "
+                      "says what it means) or `about:blank` for errors of HTTP itself",
+                      json_schema_extra={"enum": [BLANK, *(kind.uri for kind in PROBLEM_TYPES)]})
     title: str
     status: int
     detail: str
@@ -344,18 +366,25 @@ PROBLEM_DESCRIPTIONS = {
     401: "no bearer token, or an unknown or revoked one",
     403: "the token's role may not do this, or a state-changing request from a foreign Origin",
     404: "no such session, job, version, camera or token",
-    409: "conflicts with what is running or done (a capture or nightly run in progress, a finished job, ...)",
+    409: "conflicts with what is running or done (a capture or nightly run in progress, a finished job, a "
+         "height a simulated booth cannot serve, ...)",
     413: "the request body is larger than the service's limit",
     422: "a malformed path, query, header or body (each error listed), or an unknown method",
-    503: "the booth could not capture: no camera delivered frames, or a simulated booth has no capture left there",
+    503: "the booth could not capture or preview now: no camera delivered frames, the cameras are busy or "
+         "the camera process is restarting",
     507: "the data folder's disk has too little free space for the capture (names the folder and the bytes)",
 }
 
 
+def _description(status: int) -> str:
+    kinds = ", ".join(f"`{kind.uri}`" for kind in types_for_status(status))
+    return f"{PROBLEM_DESCRIPTIONS[status]} (type {kinds})" if kinds else PROBLEM_DESCRIPTIONS[status]
+
+
 def problem_responses(*statuses: int) -> dict[int | str, dict[str, Any]]:
-    """OpenAPI ``responses`` for these error statuses, each a Problem document."""
+    """OpenAPI ``responses`` for these error statuses, each a Problem document naming its possible types."""
     schema = Problem.model_json_schema()
-    return {status: {"description": PROBLEM_DESCRIPTIONS[status], "content": {PROBLEM_MEDIA_TYPE: {"schema": schema}}}
+    return {status: {"description": _description(status), "content": {PROBLEM_MEDIA_TYPE: {"schema": schema}}}
             for status in statuses}
 
 

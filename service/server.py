@@ -1,15 +1,22 @@
-"""The commands that run the service: ``booth serve``, ``booth demo`` and ``booth recalibrate``."""
+"""The commands that run the service: ``booth serve``, ``booth demo`` and ``booth recalibrate``.
+
+This module is imported only by them (it loads the server).
+"""
 
 from __future__ import annotations
 
 import gc
-import logging
+import signal
+import socket
 from collections.abc import Sequence
 from pathlib import Path
 
+import uvicorn
+
+from service import systemd
 from service.app import create_app
 from service.context import build_context
-from service.logs import PreviewAccessFilter
+from service.logs import configure_logging, log_config
 from service.settings import Settings, SettingsError
 from service.store import open_store
 
@@ -18,10 +25,24 @@ DEMO_SEED = 1
 DEMO_RECORDINGS = "recordings"
 
 
+class NotifyingServer(uvicorn.Server):
+    """uvicorn telling systemd (``Type=notify``) when it listens and when it stops."""
+
+    async def startup(self, sockets: list[socket.socket] | None = None) -> None:
+        await super().startup(sockets)
+        if self.started:  # the lifespan ran (store, booth, worker) and the socket is bound
+            systemd.notify("READY=1", "STATUS=serving")
+
+    async def shutdown(self, sockets: list[socket.socket] | None = None) -> None:
+        systemd.notify("STOPPING=1")
+        await super().shutdown(sockets)
+        # after a graceful stop, exit normally (status 0, Python's clean-up run) instead of uvicorn
+        # raising SIGTERM again, which skips it (the semaphores of the worker pools leak)
+        self._captured_signals = [sig for sig in self._captured_signals if sig != signal.SIGTERM]
+
+
 def serve_command(settings: Settings, banner: Sequence[str] = ()) -> int:
     """Run the service with uvicorn until interrupted."""
-    import uvicorn  # noqa: PLC0415 - only the serving commands need the server
-
     store = open_store(settings.database_path)
     try:
         if not settings.demo and settings.admin_token is None and not store.active_token_count():
@@ -36,11 +57,12 @@ def serve_command(settings: Settings, banner: Sequence[str] = ()) -> int:
         print(line)
     app = create_app(settings)
     gc.freeze()  # the imports' objects (numpy, open3d, FastAPI) leave the collector's work: shorter pauses
-    config = uvicorn.Config(app, host=settings.host, port=settings.port, log_level="info")
-    # uvicorn sets up its loggers while building the config: filter after that, before serving
-    logging.getLogger("uvicorn.access").addFilter(PreviewAccessFilter())
-    uvicorn.Server(config).run()
+    config = uvicorn.Config(app, host=settings.host, port=settings.port,
+                            log_config=log_config(settings.log_format, settings.log_level))
+    NotifyingServer(config).run()
     return 0
+
+
 
 
 def demo_command(data_dir: Path, host: str | None = None, port: int | None = None) -> int:
@@ -57,7 +79,8 @@ def demo_command(data_dir: Path, host: str | None = None, port: int | None = Non
         summary = synthesize(recordings, scenario=DEMO_SCENARIO, seed=DEMO_SEED,
                              progress=ProgressBar(f"rendering {DEMO_SCENARIO}"))
         print(f"rendered {summary.recordings} recordings into {recordings}")
-    settings = load_settings(data_dir=Path(data_dir), playback_dir=recordings, demo=True, nightly_cron="",
+    settings = load_settings(settings_file=None, data_dir=Path(data_dir), playback_dir=recordings, demo=True,
+                             nightly_cron="", log_format="text",
                              host=host, port=port)
     store = open_store(settings.database_path)
     try:
@@ -69,14 +92,13 @@ def demo_command(data_dir: Path, host: str | None = None, port: int | None = Non
 
 def recalibrate_command(settings: Settings) -> int:
     """``booth recalibrate``: tonight's nightly run, now, in this process; prints what it did and why."""
-    from datetime import datetime  # noqa: PLC0415
+    from service.nightly import local_now, recalibrate_now  # noqa: PLC0415
 
-    from service.nightly import recalibrate_now  # noqa: PLC0415
-
+    configure_logging(settings.log_format, settings.log_level)
     context = build_context(settings)
     try:
         context.backend.open()
-        record = recalibrate_now(context, datetime.now().astimezone(), context.schedule)
+        record = recalibrate_now(context, local_now(), context.schedule)
     finally:
         context.close()
     if record is None:

@@ -1,6 +1,9 @@
 """Service settings: defaults < settings file (TOML) < environment (``BOOTH_*``) < command line.
 
-Nothing is read at import time: ``load_settings`` builds a ``Settings`` when the service starts.
+The settings file is the one ``--config`` names, else the one ``BOOTH_SETTINGS_FILE`` names (set
+empty: none), else ``/etc/booth/service.toml`` when it exists (:func:`settings_file_for`); a file
+named explicitly must exist. Nothing is read at import time: ``load_settings`` builds a
+``Settings`` when the service starts.
 Settings refuse placeholder secrets: a configured ``admin_token`` that is empty, a well-known
 placeholder or short is an error outside demo mode.
 """
@@ -9,8 +12,9 @@ from __future__ import annotations
 
 import os
 import tomllib
+from contextvars import ContextVar
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 from pydantic import Field, SecretStr, ValidationError, field_validator, model_validator
 from pydantic_settings import (
@@ -20,10 +24,12 @@ from pydantic_settings import (
     TomlConfigSettingsSource,
 )
 
+from service.logs import LogFormat
 from service.store import ServiceError
 
 ENV_PREFIX = "BOOTH_"
 SETTINGS_FILE_ENV = "BOOTH_SETTINGS_FILE"  # path of an optional TOML settings file
+DEFAULT_SETTINGS_FILE = Path("/etc/booth/service.toml")  # used by the commands when present (deploy/INSTALL.md)
 DEFAULT_DATA_DIR = Path("booth-data")
 DEFAULT_PORT = 8000
 DEFAULT_CRON = "0 3 * * *"  # nightly recalibration at 03:00 local time
@@ -33,6 +39,7 @@ DEFAULT_MIN_FREE_BYTES = 2**30  # kept free beyond a capture's own size (~100 MB
 MIN_TOKEN_LENGTH = 32  # a secret shorter than this was typed by hand, not generated
 PLACEHOLDER_TOKENS = frozenset({"changethis", "change-me", "changeme", "secret", "token", "admin", "password"})
 LOOPBACK_HOSTS = ("localhost", "127.0.0.1", "::1")
+_SETTINGS_FILE: ContextVar[Path | None] = ContextVar("settings_file", default=None)  # load_settings' file
 
 
 class SettingsError(ServiceError):
@@ -66,6 +73,8 @@ class Settings(BaseSettings):
     nightly_captures: int = Field(1, ge=1)  # captures of the parked cube per night
     drift_threshold_mm: float = Field(5.0, gt=0)  # recalibrate when a camera drifted more than this
     drift_threshold_deg: float = Field(0.5, gt=0)
+    log_format: LogFormat = LogFormat.JSON  # one JSON object per line (journald, log shippers), or "text"
+    log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = "INFO"
 
     @classmethod
     def settings_customise_sources(
@@ -76,10 +85,10 @@ class Settings(BaseSettings):
         dotenv_settings: PydanticBaseSettingsSource,
         file_secret_settings: PydanticBaseSettingsSource,
     ) -> tuple[PydanticBaseSettingsSource, ...]:
-        file = os.environ.get(SETTINGS_FILE_ENV)
+        file = _SETTINGS_FILE.get()
         sources: list[PydanticBaseSettingsSource] = [init_settings, env_settings]
-        if file:
-            sources.append(TomlConfigSettingsSource(settings_cls, toml_file=Path(file)))
+        if file is not None:
+            sources.append(TomlConfigSettingsSource(settings_cls, toml_file=file))
         return tuple(sources)
 
     @field_validator("nightly_cron")
@@ -128,15 +137,32 @@ class Settings(BaseSettings):
         return frozenset({self.host.lower(), *LOOPBACK_HOSTS})
 
 
-def load_settings(**overrides: Any) -> Settings:
+def settings_file_for(config: Path | None) -> Path | None:
+    """The settings file a command uses: ``--config``, else ``BOOTH_SETTINGS_FILE`` (empty: none),
+    else ``/etc/booth/service.toml`` if it exists, else none."""
+    if config is not None:
+        return Path(config)
+    named = os.environ.get(SETTINGS_FILE_ENV)
+    if named is not None:
+        return Path(named) if named else None
+    return DEFAULT_SETTINGS_FILE if DEFAULT_SETTINGS_FILE.is_file() else None
+
+
+def load_settings(*, settings_file: Path | Literal["environment"] | None = "environment", **overrides: Any) -> Settings:
     """Settings from the file, the environment and ``overrides`` (None values are ignored).
 
-    Errors name the setting and, when one is configured, the settings file.
+    ``settings_file``: the TOML file to read (it must exist), None for none; by default the one
+    ``BOOTH_SETTINGS_FILE`` names, if any. Errors name the setting and the settings file.
     """
-    file = os.environ.get(SETTINGS_FILE_ENV)
-    named = f" (settings file {file}, or the environment)" if file else ""
-    if file and not Path(file).is_file():  # a typo in the path must not silently mean "defaults"
-        raise SettingsError(f"{SETTINGS_FILE_ENV}={file}: no such settings file")
+    if settings_file == "environment":
+        variable = os.environ.get(SETTINGS_FILE_ENV)
+        file, what = (Path(variable) if variable else None), f"{SETTINGS_FILE_ENV}={variable}"
+    else:
+        file, what = settings_file, f"settings file {settings_file}"
+    named = f" (settings file {file}, or the environment)" if file is not None else ""
+    if file is not None and not file.is_file():  # a typo in the path must not silently mean "defaults"
+        raise SettingsError(f"{what}: no such settings file")
+    token = _SETTINGS_FILE.set(file)
     try:
         return Settings(**{key: value for key, value in overrides.items() if value is not None})
     except ValidationError as error:
@@ -149,3 +175,5 @@ def load_settings(**overrides: Any) -> Settings:
         raise SettingsError(f"{file}: not valid TOML: {error}") from error
     except ValueError as error:  # e.g. an integer of more than 4,300 digits, an environment value that is not JSON
         raise SettingsError(f"settings: {error}{named}") from error
+    finally:
+        _SETTINGS_FILE.reset(token)

@@ -9,6 +9,7 @@ rows come back as frozen dataclasses. Each thread gets its own connection; sever
 
 from __future__ import annotations
 
+import contextlib
 import json
 import sqlite3
 import threading
@@ -349,6 +350,15 @@ class Store:
             raise
         connection.execute("COMMIT")
 
+    def check_writable(self, timeout_s: float) -> None:
+        """Take the write lock and give it back, writing nothing (on a fresh connection, so no
+        thread's transaction is disturbed); raises sqlite3.Error when the database cannot be written
+        now: a read-only file or folder, or a lock held longer than ``timeout_s``."""
+        uri = f"{self.path.resolve().as_uri()}?mode=rw"  # never creates a missing database
+        with contextlib.closing(sqlite3.connect(uri, uri=True, timeout=timeout_s, isolation_level=None)) as connection:
+            connection.execute("BEGIN IMMEDIATE")
+            connection.execute("ROLLBACK")
+
     def close(self) -> None:
         """Close every connection this store opened (in any thread)."""
         with self._lock:
@@ -531,6 +541,20 @@ class Store:
             JobStatus.FAILED, reason, utc_now(), JobStatus.RUNNING,
         )
         return sorted(row["id"] for row in rows)
+
+    def job_counts(self) -> list[tuple[str, str, int]]:
+        """``(kind, status, count)`` of every job ever queued."""
+        rows = self._all("SELECT kind, status, COUNT(*) AS n FROM jobs GROUP BY kind, status ORDER BY kind, status")
+        return [(row["kind"], row["status"], int(row["n"])) for row in rows]
+
+    def job_durations(self) -> list[tuple[str, str, float]]:
+        """``(kind, status, seconds from start to end)`` of every job that started and ended."""
+        rows = self._all(
+            "SELECT kind, status, (julianday(finished_at) - julianday(started_at)) * 86400.0 AS seconds FROM jobs "
+            "WHERE started_at IS NOT NULL AND finished_at IS NOT NULL ORDER BY id"
+        )
+        return [(row["kind"], row["status"], max(0.0, float(row["seconds"]))) for row in rows
+                if row["seconds"] is not None]
 
     # -- calibration versions ----------------------------------------------------------------
 

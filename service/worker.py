@@ -38,6 +38,7 @@ from cameras.errors import CameraError
 from cameras.recording_set import GROUND_TRUTH_FILE, load_ground_truth, open_recording_set
 from service.calibration_views import calibration_views
 from service.extrinsics_document import ExtrinsicsDocument, document_from_result
+from service.logs import configure_logging, job_context
 from service.pipeline import DEFAULT_METHOD, METHODS, CalibrationRun, run_calibration
 from service.publishing import (
     GateMargins,
@@ -86,6 +87,7 @@ class WorkerConfig:
     margins: GateMargins = field(default_factory=lambda: GateMargins(1.0, 0.1))
     drift_threshold_mm: float = 5.0
     drift_threshold_deg: float = 0.5
+    log_format: str | None = None  # the job process logs like the server (None: leave its logging as it is)
 
 
 @dataclass(frozen=True, slots=True)
@@ -162,11 +164,16 @@ class JobContext:
 # The job process
 
 
-def _die_with_parent() -> None:
-    """Job-process initializer: get SIGKILL when the worker dies, so no orphan publishes or lingers."""
+def _die_with_parent(parent_pid: int) -> None:
+    """Job-process initializer: get SIGKILL when the worker dies, so no orphan publishes or lingers.
+
+    A worker that stopped while this process was still starting (spawn and imports take seconds)
+    never sends the signal: then the process ends here."""
     with contextlib.suppress(OSError, AttributeError):
         libc = ctypes.CDLL("libc.so.6", use_errno=True)
         libc.prctl(PR_SET_PDEATHSIG, signal.SIGKILL)
+    if os.getppid() != parent_pid:
+        os._exit(1)
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C stops the server, which stops the job
 
 
@@ -175,12 +182,17 @@ def _ready() -> bool:
 
 
 def run_in_job_process(handler: JobHandler, spec: JobSpec) -> tuple[str, JobOutcome | str]:
-    """Entry point of the job process: ``("ok", outcome)``, ``("cancelled", why)`` or ``("failed", why)``."""
+    """Entry point of the job process: ``("ok", outcome)``, ``("cancelled", why)`` or ``("failed", why)``.
+
+    Everything the job logs carries its ``job_id``."""
+    if spec.config.log_format is not None:
+        configure_logging(spec.config.log_format)
     store = Store(spec.config.database)
     context = JobContext(store, spec.job.id)
     try:
         context.check_cancel()
-        return "ok", handler.run(spec, context)
+        with job_context(spec.job.id):
+            return "ok", handler.run(spec, context)
     except JobCancelledError as error:
         return "cancelled", str(error)
     except (JobRefusedError, CameraError, CalibrationError, StoreError, OSError) as error:
@@ -338,7 +350,8 @@ class Worker:
     def _executor(self) -> ProcessPoolExecutor:
         if self._pool is None:
             context = multiprocessing.get_context("spawn")  # never fork a process that may hold librealsense
-            self._pool = ProcessPoolExecutor(max_workers=1, mp_context=context, initializer=_die_with_parent)
+            self._pool = ProcessPoolExecutor(max_workers=1, mp_context=context, initializer=_die_with_parent,
+                                             initargs=(os.getpid(),))
         return self._pool
 
     # -- one job -----------------------------------------------------------------------------
@@ -347,6 +360,8 @@ class Worker:
         job = self.store.claim_job(f"{self.lease_prefix}-{uuid.uuid4().hex[:8]}")
         if job is not None:
             self.store.add_event("job", {"job_id": job.id, "status": "running", "kind": job.kind})
+            logger.info("job %s (%s, session %s) started", job.id, job.kind, job.session_id,
+                        extra={"job_id": job.id, "session_id": job.session_id})
         return job
 
     def spec(self, job: JobRecord) -> JobSpec:
@@ -383,7 +398,7 @@ class Worker:
             except (JobRefusedError, CalibrationError, CameraError, StoreError, OSError, ValueError) as error:
                 self._end(job, JobStatus.FAILED, str(error))
             except Exception as error:  # a failed job is data: the worker keeps running
-                logger.exception("job %s: publishing its outcome failed", job.id)
+                logger.exception("job %s: publishing its outcome failed", job.id, extra={"job_id": job.id})
                 self._end(job, JobStatus.FAILED, f"unexpected {type(error).__name__}: {error}")
         else:
             self._end(job, JobStatus.CANCELLED if status == "cancelled" else JobStatus.FAILED, str(payload))
@@ -395,6 +410,9 @@ class Worker:
             if ended:
                 self.store.add_event("job", {"job_id": job.id, "status": status, "error": error},
                                      connection=connection)
+        if ended:
+            log = logger.info if status is JobStatus.CANCELLED else logger.warning
+            log("job %s %s: %s", job.id, status, error, extra={"job_id": job.id, "session_id": job.session_id})
         handler = self.handlers.get(job.kind)
         if ended and handler is not None:
             handler.ended(job, status, error, self)
@@ -415,6 +433,9 @@ class Worker:
             document, origin=origin, verdict=verdict, make_current=make_current, reason=reason, report=report,
             job_id=job.id, session_id=job.session_id, on_commit=finish_job,
         )
+        logger.info("job %s succeeded: version %s %s (%s)", job.id, record.version,
+                    "is current" if make_current else "was kept aside", reason,
+                    extra={"job_id": job.id, "session_id": job.session_id, "version": record.version})
         return record.version
 
     def finish_without_version(self, job: JobRecord, outcome: dict[str, Any]) -> None:
@@ -423,6 +444,7 @@ class Worker:
             if self.store.finish_job(job.id, job.lease, JobStatus.SUCCEEDED, None, None, outcome, connection):
                 self.store.add_event("job", {"job_id": job.id, "status": "succeeded", "version": None},
                                      connection=connection)
+                logger.info("job %s succeeded without a new version", job.id, extra={"job_id": job.id})
 
     # -- modes -------------------------------------------------------------------------------
 

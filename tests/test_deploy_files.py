@@ -57,3 +57,19 @@ def test_the_install_guide_names_only_files_that_ship() -> None:
     guide = (DEPLOY / "INSTALL.md").read_text()
     named = set(re.findall(r"/opt/booth/deploy/([\w.-]+)", guide))
     assert named and all((DEPLOY / name).is_file() for name in named)
+
+
+def test_the_service_unit_notifies_systemd_and_is_hardened() -> None:
+    unit = dict(line.split("=", 1) for line in (DEPLOY / "booth.service").read_text().splitlines()
+                if "=" in line and not line.startswith("#") and not line.startswith("DeviceAllow"))
+    assert unit["Type"] == "notify" and int(unit["WatchdogSec"]) > 0
+    assert unit["NoNewPrivileges"] == "yes" and unit["ProtectSystem"] == "strict" and unit["PrivateTmp"] == "yes"
+    data = _booth_arguments(unit["ExecStart"])
+    assert unit["ReadWritePaths"] == data[data.index("--data") + 1]  # the one folder it writes
+    assert "DeviceAllow=char-usb_device rw" in (DEPLOY / "booth.service").read_text()
+
+
+def test_the_container_is_healthy_only_while_the_service_is_ready() -> None:
+    text = (DEPLOY / "Containerfile").read_text()
+    healthcheck = text[text.index("HEALTHCHECK"):].split("\nCMD ")[0]
+    assert "/api/ready" in healthcheck and "/api/health" not in healthcheck

@@ -10,10 +10,12 @@ from service.routes import (
     extrinsics,
     health,
     jobs,
+    metrics,
     nightly,
+    problems,
     sessions,
     tokens,
 )
 
 ROUTERS = tuple(module.router for module in (extrinsics, health, tokens, booth, cameras, sessions, jobs,
-                                              calibrations, events, nightly))
+                                              calibrations, events, nightly, problems, metrics))

@@ -6,6 +6,7 @@ from typing import Annotated
 
 from fastapi import APIRouter, Header, status
 
+from cameras.errors import HeightUnavailableError
 from service.deps import ContextDep, DeskDep, OperatorDep, StoreDep
 from service.routes.params import RowId
 from service.schemas import (
@@ -22,7 +23,6 @@ from service.schemas import (
     problem_responses,
 )
 from service.simulated_booth import booth_heights
-from service.store import ConflictError
 from service.worker import enqueue_calibration
 
 router = APIRouter(prefix="/api/sessions", tags=["sessions"], responses=READ_ERRORS)
@@ -55,7 +55,8 @@ def capture(
 ) -> CaptureOut:
     served = booth_heights(desk.backend.inner)  # a simulated booth's (GET /api/booth); empty: the live booth, any
     if served and body.height not in served:
-        raise ConflictError(f"capture of height {body.height}: this booth serves heights {', '.join(map(str, served))}")
+        raise HeightUnavailableError(body.height, f"capture of height {body.height}: this booth serves heights "
+                                     f"{', '.join(map(str, served))}")
     return CaptureOut.model_validate(desk.capture_once(session_id, body.height, idempotency_key))
 
 

@@ -28,6 +28,7 @@ import schemathesis
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from schemathesis import Case, GenerationMode
+from schemathesis.checks import not_a_server_error
 from starlette.types import Receive, Scope, Send
 
 from calibration.transforms import random_transform
@@ -52,7 +53,7 @@ EXAMPLES_PER_OPERATION = [
 ]
 STREAM_TIMEOUT_S = 0.5  # GET /api/events follows the stream: read what comes within this long
 # fast captures (tiny images), never exhausted (99 per height, the most a scenario has): a simulated
-# booth that ran out of captures answers 503
+# booth that ran out of captures answers 409, and the other operations would then meet only that
 SCENARIO = """base = "quick"
 name = "api-schema"
 [depth]
@@ -64,7 +65,9 @@ height = 48
 [cube]
 captures_per_height = 99
 """
-PUBLIC = {("GET", "/api/health")}
+PUBLIC = {("GET", "/api/health"), ("GET", "/api/ready"), ("GET", "/problems"), ("GET", "/problems/{slug}")}
+# GET /api/ready answers 503 by design while a check fails (here: no worker runs), as its schema declares
+READINESS = ("GET", "/api/ready")
 WRONG_TOKEN = "booth_000000000000_forged"
 
 
@@ -170,7 +173,8 @@ def test_every_operation_conforms_and_never_fails_on_the_server(api: Any, servic
             # a fresh key: reusing one for a different request is answered 422, as the IETF
             # Idempotency-Key draft says, which schemathesis would take for valid data refused
             case.headers[header] = uuid.uuid4().hex
-        statuses[case.call_and_validate(headers=auth, **stream).status_code] += 1
+        excluded = [not_a_server_error] if (method, path) == READINESS else []
+        statuses[case.call_and_validate(headers=auth, excluded_checks=excluded, **stream).status_code] += 1
 
     statuses: Counter[int] = Counter()
     call()
@@ -191,7 +195,8 @@ def test_every_protected_route_refuses_a_missing_or_wrong_token(service: Service
     operations = _operations(client)
     protected = [(method, path) for method, path in operations if (method, path) not in PUBLIC]
 
-    assert len(protected) == len(operations) - 1 and all(path.startswith("/api/") for _, path in protected)
+    assert len(protected) == len(operations) - len(PUBLIC)
+    assert all(path.startswith("/api/") or path == "/metrics" for _, path in protected)
     for method, path in protected:
         url = _concrete(path) + ("?follow=false" if path == "/api/events" else "")
         for headers in ({}, {"Authorization": f"Bearer {WRONG_TOKEN}"}, {"Authorization": "Basic YTpi"}):

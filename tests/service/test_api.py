@@ -270,6 +270,38 @@ def test_errors_are_problem_json(booth: Booth) -> None:
     assert finished.status_code == 409 and "already succeeded" in finished.json()["detail"]
     assert unknown.status_code == 422 and "unknown calibration method 'magic'" in unknown.json()["detail"]
     assert {r.headers["content-type"] for r in (missing, invalid, finished, unknown)} == {"application/problem+json"}
+    assert [r.json()["type"] for r in (missing, invalid, finished, unknown)] == [
+        "/problems/not-found", "/problems/invalid-request", "/problems/conflict", "/problems/unknown-method"]
+    assert unknown.json()["title"] == "Unknown calibration method"
+
+
+def test_a_booth_without_captures_left_of_a_height_answers_409_naming_it(booth: Booth) -> None:
+    exhausted = booth.client.post(f"/api/sessions/{booth.session}/captures", json={"height": 1},
+                                  headers=booth.operator)  # the fixture captured both of height 1
+    unserved = booth.client.post(f"/api/sessions/{booth.session}/captures", json={"height": 7},
+                                 headers=booth.operator)
+
+    for response in (exhausted, unserved):
+        assert response.status_code == 409, response.text
+        assert response.json()["type"] == "/problems/height-unavailable"
+    assert "all 2 captures of height 1 are used" in exhausted.json()["detail"]
+    assert "capture of height 7: this booth serves heights 1, 2, 3, 4" in unserved.json()["detail"]
+
+
+def test_every_problem_type_is_documented_and_declared(booth: Booth) -> None:
+    from service.problem_types import PROBLEM_TYPES  # noqa: PLC0415
+
+    capture = booth.client.get("/openapi.json").json()["paths"]["/api/sessions/{session_id}/captures"]["post"]
+    declared = capture["responses"]["409"]["content"]["application/problem+json"]["schema"]["properties"]["type"]
+    assert "/problems/capture-busy" in capture["responses"]["409"]["description"]
+    for kind in PROBLEM_TYPES:
+        page = booth.client.get(kind.uri)
+        assert page.status_code == 200 and page.headers["content-type"].startswith("text/html")
+        assert kind.title in page.text and str(kind.status) in page.text
+        assert kind.uri in declared["enum"]
+    index = booth.client.get("/problems")
+    assert index.status_code == 200 and all(kind.uri in index.text for kind in PROBLEM_TYPES)
+    assert booth.client.get("/problems/no-such-kind").status_code == 404
 
 
 def test_a_queued_job_is_cancelled_at_once(booth: Booth) -> None:

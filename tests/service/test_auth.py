@@ -28,6 +28,7 @@ UNAUTHENTICATED, FORBIDDEN = 401, 403
 # every route: method, path, the lowest role that may call it, JSON body
 ROUTES: list[tuple[str, str, str, dict | None]] = [
     ("GET", "/api/whoami", "reader", None),
+    ("GET", "/metrics", "reader", None),
     ("GET", "/api/booth", "reader", None),
     ("GET", "/api/extrinsics", "reader", None),
     ("GET", "/api/extrinsics/history", "reader", None),
@@ -82,7 +83,8 @@ def test_the_matrix_covers_every_route(service: tuple[TestClient, dict[str, str]
          .replace(str(VERSION), "{version}").replace(SERIAL, "{serial}").replace("nosuchtoken0", "{token_id}"))
         for m, p in covered
     }
-    assert documented - {("GET", "/api/health")} == templated
+    public = {("GET", "/api/health"), ("GET", "/api/ready"), ("GET", "/problems"), ("GET", "/problems/{slug}")}
+    assert documented - public == templated
 
 
 @pytest.mark.parametrize(("method", "path", "needs", "body"), ROUTES, ids=[f"{m} {p}" for m, p, _, _ in ROUTES])

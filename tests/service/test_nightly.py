@@ -9,8 +9,9 @@ import shutil
 import warnings
 from collections.abc import Iterator
 from dataclasses import dataclass
-from datetime import datetime, timedelta, timezone
+from datetime import UTC, date, datetime, timedelta, timezone
 from pathlib import Path
+from zoneinfo import ZoneInfo
 
 import numpy as np
 import pytest
@@ -74,7 +75,7 @@ def test_the_default_cron_is_due_at_three_and_caught_up_within_the_grace_window(
     assert due_slot(schedule, three + timedelta(hours=6, minutes=1), GRACE_S) is None
     assert due_slot(schedule, three - timedelta(minutes=1), GRACE_S) is None  # yesterday's is long past
     assert schedule.next(three) == three + timedelta(days=1)
-    assert slot_key(three) == "2026-12-13T03:00+01:00"
+    assert slot_key(three) == "2026-12-13T03:00"
 
 
 def test_cron_fields_lists_ranges_steps_and_errors() -> None:
@@ -91,6 +92,48 @@ def test_cron_fields_lists_ranges_steps_and_errors() -> None:
         load_settings(nightly_cron="every night")
 
 
+def test_names_of_days_and_macros_are_cron_too() -> None:
+    monday = parse_cron("0 3 * * MON")
+    daily = parse_cron("@daily")
+    saturday = datetime(2026, 12, 12, 12, 0, tzinfo=LOCAL)
+
+    assert monday.previous(saturday) == datetime(2026, 12, 7, 3, 0, tzinfo=LOCAL)
+    assert monday.next(saturday) == datetime(2026, 12, 14, 3, 0, tzinfo=LOCAL)
+    assert daily.previous(saturday) == datetime(2026, 12, 12, 0, 0, tzinfo=LOCAL)
+    with pytest.raises(CronError, match="unknown macro"):
+        parse_cron("@reboot")
+    with pytest.raises(CronError, match="5 fields"):
+        parse_cron("0 0 3 * * *")  # croniter would read a seconds field: not offered
+
+
+@pytest.mark.parametrize(("expression", "day"), [
+    ("30 2 * * *", date(2026, 3, 29)),  # spring: 02:00-03:00 does not exist
+    ("30 2 * * *", date(2026, 10, 25)),  # autumn: 02:00-03:00 happens twice
+    ("0 3 * * *", date(2026, 10, 25)),
+    ("30 1 * * *", date(2026, 3, 29)),
+])
+def test_a_night_runs_exactly_once_on_both_daylight_saving_nights(tmp_path: Path, expression: str, day: date) -> None:
+    zone = ZoneInfo("Europe/Berlin")
+    store = open_store(tmp_path / "booth.db")
+    started: list[str] = []
+
+    def start(slot: str) -> str | None:
+        if not store.claim_night(slot):
+            return None
+        started.append(slot)
+        return slot
+
+    start_utc = datetime.combine(day, datetime.min.time(), tzinfo=UTC) - timedelta(hours=2)
+    minutes = iter(range(0, 8 * 60))  # the scheduler's clock every minute, 22:00 UTC the day before to 06:00
+    scheduler = NightlyScheduler(parse_cron(expression), GRACE_S, store, start,
+                                 clock=lambda: (start_utc + timedelta(minutes=next(minutes))).astimezone(zone))
+    for _ in range(8 * 60):
+        scheduler.tick()
+    store.close()
+
+    assert len(started) == 1 and started[0].startswith(day.isoformat()), started
+
+
 def test_a_night_runs_exactly_once_across_restarts(tmp_path: Path) -> None:
     store = open_store(tmp_path / "booth.db")
     started: list[str] = []
@@ -104,13 +147,13 @@ def test_a_night_runs_exactly_once_across_restarts(tmp_path: Path) -> None:
     clock = iter([datetime(2026, 12, 13, 3, 0, 5, tzinfo=LOCAL), datetime(2026, 12, 13, 3, 1, tzinfo=LOCAL),
                   datetime(2026, 12, 13, 7, 0, tzinfo=LOCAL), datetime(2026, 12, 14, 3, 0, tzinfo=LOCAL)])
     first = NightlyScheduler(parse_cron("0 3 * * *"), GRACE_S, store, start, clock=lambda: next(clock))
-    assert first.tick() == "2026-12-13T03:00+01:00"
+    assert first.tick() == "2026-12-13T03:00"
     assert first.tick() is None
     restarted = NightlyScheduler(parse_cron("0 3 * * *"), GRACE_S, Store(store.path), start,
                                  clock=lambda: next(clock))
     assert restarted.tick() is None  # 07:00, same night: already done
-    assert restarted.tick() == "2026-12-14T03:00+01:00"
-    assert started == ["2026-12-13T03:00+01:00", "2026-12-14T03:00+01:00"]
+    assert restarted.tick() == "2026-12-14T03:00"
+    assert started == ["2026-12-13T03:00", "2026-12-14T03:00"]
     restarted.store.close()
     store.close()
 
