@@ -68,6 +68,7 @@ class RecordingSummary:
     streams: tuple[StreamSummary, ...]
     depth_units_m: float | None
     depth_to_color: np.ndarray | None
+    lead_frames: int = 0  # copies of the first frame before the burst, counted in the streams' frames
 
     def to_dict(self) -> dict[str, Any]:
         """A JSON-serialisable form (metres, milliseconds, row-major 4x4)."""
@@ -75,6 +76,7 @@ class RecordingSummary:
             "path": str(self.path),
             "container": self.container,
             "file_version": self.file_version,
+            "lead_frames": self.lead_frames,
             "device": asdict(self.device),
             "depth_units_m": self.depth_units_m,
             "depth_to_color": None if self.depth_to_color is None else self.depth_to_color.tolist(),
@@ -119,7 +121,7 @@ def inspect_recording(path: Path) -> RecordingSummary:
     path = Path(path)
     if not path.is_file() or path.suffix not in RECORDING_SUFFIXES:
         raise RecordingError(f"{path}: no such .bag or .db3 recording")
-    file_version = container_facts(path).file_version
+    facts = container_facts(path)
     rs = rs_module()
     device, playback = load_playback_device(rs, path)
     pairs = [(sensor, profile) for sensor in device.query_sensors() for profile in sensor.get_stream_profiles()]
@@ -129,7 +131,8 @@ def inspect_recording(path: Path) -> RecordingSummary:
     return RecordingSummary(
         path=path,
         container="ROS1 bag" if path.suffix == ".bag" else "ROS2 sqlite (db3)",
-        file_version=file_version,
+        file_version=facts.file_version,
+        lead_frames=facts.lead_frames,
         device=device_info(rs, device),
         streams=streams,
         depth_units_m=float(depth[0].as_depth_sensor().get_depth_scale()) if depth else None,
@@ -142,7 +145,9 @@ def format_summary(summary: RecordingSummary) -> str:
     device = summary.device
     lines = [
         f"{summary.path}",
-        f"  container      {summary.container}, file version {summary.file_version}",
+        f"  container      {summary.container}, file version {summary.file_version}"
+        + (f", {summary.lead_frames} lead frames before the burst (for rs.pipeline playback)"
+           if summary.lead_frames else ""),
         f"  device         {device.name}, serial {device.serial}, firmware {device.firmware}",
         f"                 product id {device.product_id or '-'}, USB {device.usb_type or '-'}",
     ]

@@ -27,6 +27,16 @@ function append(element, children) {
   }
 }
 
+const SVG = "http://www.w3.org/2000/svg";
+
+/** Create an SVG element: svg("rect", {x: 0, width: 4}, child). */
+export function svg(tag, attrs = {}, ...children) {
+  const element = document.createElementNS(SVG, tag);
+  for (const [name, value] of Object.entries(attrs)) element.setAttribute(name, String(value));
+  for (const child of children) element.append(child);
+  return element;
+}
+
 /** Replace an element's children. */
 export function replace(element, ...children) {
   element.replaceChildren();

@@ -2,7 +2,7 @@
 // (rollback), and the nightly runs with what each decided.
 
 import { ApiError, api, post } from "./api.js";
-import { announce, fmt, h, replace, when } from "./dom.js";
+import { announce, fmt, h, replace, svg, when } from "./dom.js";
 
 const QUALITY_VERSIONS = 20; // the newest versions whose documents are read for the quality column
 
@@ -15,6 +15,60 @@ export function quality(document) {
   const bad = cameras.filter((c) => c.verdict === "weak" || c.verdict === "failed").length + uncalibrated;
   return `${cameras.length} of ${cameras.length + uncalibrated} cameras · worst residual ${fmt(worstMm, 2)} mm / `
     + `${fmt(worstDeg, 3)}°${bad ? ` · ${bad} weak or failed` : ""}`;
+}
+
+const DRIFT_NIGHTS = 14; // the newest nights that measured drift, shown per camera as a trend
+
+/** Each camera's drift on the nights that measured it (oldest first), and the newest thresholds. */
+export function driftByCamera(runs) {
+  const measured = runs.filter((r) => (r.details?.drift || []).length)
+    .sort((a, b) => a.started_at.localeCompare(b.started_at)).slice(-DRIFT_NIGHTS);
+  const cameras = new Map();
+  for (const run of measured) {
+    for (const d of run.details.drift) {
+      if (!cameras.has(d.serial)) cameras.set(d.serial, []);
+      cameras.get(d.serial).push({ slot: run.slot, mm: d.mm, deg: d.deg, note: d.note });
+    }
+  }
+  const thresholds = measured.length ? measured[measured.length - 1].details.thresholds || {} : {};
+  return { nights: measured.map((r) => r.slot), cameras, thresholds };
+}
+
+/** A small line of a camera's drift (mm) over the nights, the threshold dashed. */
+function trend(points, thresholdMm) {
+  const width = 140;
+  const height = 32;
+  const values = points.map((p) => p.mm).filter((v) => typeof v === "number");
+  const top = Math.max(thresholdMm || 0, ...values, 0.001);
+  const x = (i) => (points.length > 1 ? (i * width) / (points.length - 1) : width / 2);
+  const y = (v) => height - (v / top) * (height - 2) - 1;
+  const line = points.map((p, i) => (typeof p.mm === "number" ? `${x(i).toFixed(1)},${y(p.mm).toFixed(1)}` : null))
+    .filter(Boolean).join(" ");
+  const label = `drift over ${points.length} nights: ${points.map((p) => fmt(p.mm, 2)).join(", ")} mm`;
+  return svg("svg", { viewBox: `0 0 ${width} ${height}`, class: "drift-trend", role: "img", "aria-label": label },
+    thresholdMm ? svg("line", { x1: 0, x2: width, y1: y(thresholdMm), y2: y(thresholdMm), class: "drift-threshold" }) : "",
+    svg("polyline", { points: line, class: "drift-line" }),
+    ...points.map((p, i) => (typeof p.mm === "number"
+      ? svg("circle", { cx: x(i), cy: y(p.mm), r: 2, class: p.mm > (thresholdMm || Infinity) ? "drift-over" : "drift-point" })
+      : "")));
+}
+
+/** The drift table: per camera the last night's drift (mm, deg) and its trend across nights. */
+function renderDrift(runs) {
+  const { nights, cameras, thresholds } = driftByCamera(runs);
+  if (!nights.length) return null;
+  const over = (p) => p && ((p.mm ?? 0) > (thresholds.mm ?? Infinity) || (p.deg ?? 0) > (thresholds.deg ?? Infinity));
+  return h("div", { id: "drift" },
+    h("h4", {}, `Drift per camera, last ${nights.length} ${nights.length === 1 ? "night" : "nights"}`
+      + (thresholds.mm ? ` (recalibrates beyond ${fmt(thresholds.mm, 1)} mm or ${fmt(thresholds.deg, 2)}°)` : "")),
+    h("div", { class: "table-scroll" }, h("table", { id: "drift-table" },
+      h("thead", {}, h("tr", {}, ["Camera", "Last night (mm)", "(°)", "Trend"].map((t) => h("th", { scope: "col" }, t)))),
+      h("tbody", {}, [...cameras].map(([serial, points]) => {
+        const last = points[points.length - 1];
+        return h("tr", { dataset: { serial }, class: over(last) ? "drifted" : null },
+          h("th", { scope: "row" }, serial), h("td", {}, fmt(last.mm, 2)), h("td", {}, fmt(last.deg, 3)),
+          h("td", { title: last.note || null }, trend(points, thresholds.mm)));
+      })))));
 }
 
 export class HistoryPanel {
@@ -164,7 +218,8 @@ export class HistoryPanel {
           h("tbody", {}, runs.map((r) => h("tr", {},
             h("th", { scope: "row" }, r.slot), h("td", {}, r.status), h("td", {}, r.action), h("td", {}, r.reason),
             h("td", {}, r.version ? `v${r.version}` : "—"))))))
-        : h("p", { class: "hint" }, "No nightly run yet."));
+        : h("p", { class: "hint" }, "No nightly run yet."),
+      renderDrift(runs));
   }
 
   destroy() {

@@ -3,10 +3,9 @@
 // view of the poses, the per-camera change against the current calibration, and publish / keep.
 
 import { api, optional, post } from "./api.js";
-import { announce, fmt, h, place, replace, when } from "./dom.js";
+import { announce, fmt, h, place, replace, svg, when } from "./dom.js";
 import { PoseView } from "./viewer3d.js";
 
-const SVG = "http://www.w3.org/2000/svg";
 const VERDICTS = {
   ok: { symbol: "✓", text: "ok" },
   weak: { symbol: "◐", text: "weak" },
@@ -26,13 +25,6 @@ function verdictOf(camera) {
 
 function byPosition(a, b) {
   return (a.row || 99) - (b.row || 99) || (a.col || 99) - (b.col || 99) || a.serial.localeCompare(b.serial);
-}
-
-function svg(tag, attrs = {}, ...children) {
-  const element = document.createElementNS(SVG, tag);
-  for (const [name, value] of Object.entries(attrs)) element.setAttribute(name, String(value));
-  for (const child of children) element.append(child);
-  return element;
 }
 
 /** One camera's histogram of point-to-model distances as a small bar chart. */
