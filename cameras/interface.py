@@ -2,10 +2,12 @@
 
 A backend is a booth of cameras. It lists its devices, opens with a :class:`StreamProfile`,
 captures a burst of K frames on every camera (or some) as :class:`~cameras.recording.Recording`
-objects, so a capture writes with the existing writers and calibrates as it is, reports each
-camera's :class:`CameraHealth`, and closes (idempotently). ``capture(height, ...)`` names the cube
-height the operator placed the cube at: the simulators serve the next unused capture of that
-height, the live booth ignores it (the cube is physically there).
+objects, so a capture writes with the existing writers and calibrates as it is, gives each
+camera's latest frame for previews (the live booth's newest streamed frame, a simulator's last
+captured one), reports each camera's :class:`CameraHealth`, and closes (idempotently).
+``capture(height, ...)`` names the cube height the operator placed the cube at: the simulators
+serve the next unused capture of that height, the live booth ignores it (the cube is physically
+there).
 
 Per-camera failures are data, not exceptions: a burst yields one :class:`CameraResult` per camera,
 holding a Recording or a :class:`~cameras.errors.CameraDeviceError` naming the camera, so one bad
@@ -26,6 +28,7 @@ from typing import Protocol, runtime_checkable
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
+from calibration.rgbd import RGBDFrame
 from cameras.booth_config import BoothConfig
 from cameras.errors import (
     BoothConfigError,
@@ -39,6 +42,8 @@ from cameras.recording import DeviceInfo, Recording, StreamFrames
 MAX_BURST_FRAMES = 300  # 10 s at 30 fps: a still cube needs a few frames, more is a typo
 MAX_GROUP_SIZE = 12  # one booth; more cameras than that never stream on one host anyway
 MAX_DEPTH_UNITS_M = 0.01  # D4xx accept up to 10 mm per unit (coarser is useless at booth range)
+USB_CONTROLLER_MB_S = 300.0  # what one USB 3 host controller sustains for video (see cameras.live.plan)
+WARMUP_FRAMES = 30  # frames after a start that never count, unless the exposure metadata converged sooner
 SIMULATED_FRAME_TIMEOUT_S = 2.0  # what a simulated frame timeout reports; nothing actually waits
 
 
@@ -46,7 +51,8 @@ class CameraState(StrEnum):
     """What a camera is doing, as its health reports it."""
 
     CLOSED = "closed"  # the backend is not open
-    READY = "ready"  # connected, open, not streaming
+    READY = "ready"  # connected, open, ready to capture (a live camera: streaming, exposure settled)
+    STARTING = "starting"  # a live camera starting its stream or settling its auto-exposure
     CAPTURING = "capturing"  # a burst is in progress
     DISCONNECTED = "disconnected"  # not enumerated: unplugged, missing, or not back yet after a reset
     FAILED = "failed"  # connected, but its last burst failed
@@ -89,7 +95,8 @@ class StreamProfile:
 class CameraHealth:
     """A snapshot of one camera: ``last_frame_time_s`` is wall-clock time (s since the epoch) of its
     last delivered frame, ``dropped_frames`` counts frame-number gaps seen in its bursts so far,
-    ``temperature_c`` the projector/ASIC temperature in degrees Celsius where the device reports it."""
+    ``temperature_c`` the projector/ASIC temperature in degrees Celsius where the device reports it;
+    ``detail`` says what is wrong and ``action`` what to do about it (empty when nothing is)."""
 
     serial: str
     state: CameraState
@@ -98,6 +105,7 @@ class CameraHealth:
     dropped_frames: int = 0
     temperature_c: float | None = None
     detail: str = ""
+    action: str = ""
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -150,6 +158,11 @@ class CameraBackend(Protocol):
         no camera can serve (not open, no such height); per-camera failures arrive as results."""
         ...
 
+    def latest_frame(self, serial: str) -> RGBDFrame | None:
+        """The camera's newest frame for a preview (in memory only), None when it has none yet;
+        never starts or stops a camera. Raises CameraError when the backend is not open."""
+        ...
+
     def health(self) -> dict[str, CameraHealth]:
         """A health snapshot per camera (booth cameras and any unknown connected ones)."""
         ...
@@ -173,7 +186,7 @@ class Camera(Protocol):
     def health(self) -> CameraHealth: ...
 
 
-_BACKEND_MEMBERS = ("name", "booth", "list_devices", "open", "capture", "health", "close")
+_BACKEND_MEMBERS = ("name", "booth", "list_devices", "open", "capture", "latest_frame", "health", "close")
 
 
 def register_backend(backend: object) -> CameraBackend:
@@ -212,27 +225,34 @@ class BoothCamera:
 
 @dataclass(frozen=True, slots=True)
 class CaptureSettings:
-    """booth.toml ``[capture]``: burst length (frames), cameras streaming at once (``group_size``),
-    hardware sync within a group (one master), the frame timeout (s), frames dropped while auto
-    exposure settles, the daily cap of hardware resets per camera, and the stream profile."""
+    """booth.toml ``[capture]``: burst length (frames), hardware sync (one master), the frame
+    timeout (s), frames after a start that never count while auto-exposure settles (fewer when the
+    exposure metadata shows it converged), the daily cap of hardware resets per camera, the stream
+    profile, the bandwidth one USB controller carries (MB/s), the largest group started together
+    where a controller cannot carry all its cameras streaming (None: as many as fit), and whether a
+    capture checks that the cube stayed still."""
 
     frames: int = 4
-    group_size: int = 1
+    group_size: int | None = None
     hardware_sync: bool = False
     frame_timeout_s: float = 2.0
-    warmup_frames: int = 15
+    warmup_frames: int = WARMUP_FRAMES
     max_resets_per_day: int = 3
     profile: StreamProfile = field(default_factory=StreamProfile)
+    usb_controller_mb_s: float = USB_CONTROLLER_MB_S
+    stillness_check: bool = True
 
 
 class _CaptureModel(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True, strict=True, allow_inf_nan=False)
 
     frames: int = Field(4, ge=1, le=MAX_BURST_FRAMES)
-    group_size: int = Field(1, ge=1, le=MAX_GROUP_SIZE)
+    group_size: int | None = Field(None, ge=1, le=MAX_GROUP_SIZE)
     hardware_sync: bool = False
     frame_timeout_s: float = Field(2.0, gt=0, le=60)  # longer hides an unplugged camera from the operator
-    warmup_frames: int = Field(15, ge=0, le=MAX_BURST_FRAMES)  # half a second of auto exposure at 30 fps
+    warmup_frames: int = Field(WARMUP_FRAMES, ge=0, le=MAX_BURST_FRAMES)  # 1 s at 30 fps: auto-exposure settles
+    usb_controller_mb_s: float = Field(USB_CONTROLLER_MB_S, gt=0, le=5000)
+    stillness_check: bool = True
     max_resets_per_day: int = Field(3, ge=0, le=100)
     depth_width: int = Field(848, gt=0)
     depth_height: int = Field(480, gt=0)
@@ -271,6 +291,8 @@ def capture_settings(booth: BoothConfig) -> CaptureSettings:
         model.warmup_frames,
         model.max_resets_per_day,
         profile,
+        model.usb_controller_mb_s,
+        model.stillness_check,
     )
 
 
@@ -344,6 +366,7 @@ class SimulatedBooth:
         self._bursts = 0  # bursts started so far; fault windows count them
         self._used: dict[int, int] = {}  # height -> captures of it served so far
         self._last_frame_s: dict[str, float] = {}
+        self._latest: dict[str, RGBDFrame] = {}  # serial -> middle frame of its last recording, for previews
         self._failed: dict[str, str] = {}  # serial -> why its last burst failed
 
     # -- what subclasses provide -------------------------------------------------------------
@@ -388,6 +411,12 @@ class SimulatedBooth:
 
     def health(self) -> dict[str, CameraHealth]:
         return {serial: self._health_of(serial) for serial in self._ordered(self._devices())}
+
+    def latest_frame(self, serial: str) -> RGBDFrame | None:
+        """The middle frame of the camera's last captured recording (a simulated booth streams nothing)."""
+        if not self._open:
+            raise CameraError(f"{self.name} backend: preview before open() (or after close())")
+        return self._latest.get(serial)
 
     def capture(self, height: int, frames: int, serials: Sequence[str] | None = None) -> Burst:
         if not self._open:
@@ -476,4 +505,6 @@ class SimulatedBooth:
         else:
             self._failed.pop(result.serial, None)
             self._last_frame_s[result.serial] = self._clock()
+            if result.recording is not None and (frames := result.recording.frames()):
+                self._latest[result.serial] = frames[len(frames) // 2]
         return result

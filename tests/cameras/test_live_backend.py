@@ -1,24 +1,21 @@
-"""The live backend without devices: planning, error mapping, reset cap and replug tracking as pure
-code; the camera process (CameraServer) and its supervision with pyrealsense2 faked at its boundary.
-
-``fake_rs(FakeBooth(...))`` builds an object with the attributes of the ``pyrealsense2`` module that
-the live backend uses (context, config, pipeline, stream, format, option, camera_info,
-rs400_visual_preset). It is injected as the backend's ``rs_loader`` (a picklable partial), so it runs
-inside the real spawned camera process; nothing of ours is monkeypatched. Its pipelines have no
-``wait_for_frames``: calling the raising wait would fail every test.
+"""The live backend without devices: planning, error mapping, the reset cap, replug tracking and
+exposure settling as pure code; the camera process (CameraServer, its streams and its manager)
+in this process and supervised in the real spawned process, with pyrealsense2 faked at its
+boundary (``tests/cameras/fake_realsense.py``: the failure shapes the real SDK over DDS cannot
+produce). Nothing of ours is monkeypatched. Waits poll for an outcome with a generous deadline;
+no test asserts an elapsed time.
 """
 
 from __future__ import annotations
 
 import functools
-import json
 import os
 import signal
 import threading
 import time
-from dataclasses import dataclass, field
+from collections.abc import Callable, Iterator
+from dataclasses import replace
 from pathlib import Path
-from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
@@ -33,321 +30,65 @@ from cameras.errors import (
     CameraUnavailableError,
     FrameTimeoutError,
 )
-from cameras.interface import CameraState, CaptureSettings, Fault, FaultKind, StreamProfile, register_backend
+from cameras.interface import CameraState, CaptureSettings, StreamProfile, register_backend
 from cameras.live import (
     CameraServer,
     DeviceTracker,
     LiveBackend,
     LiveTiming,
+    ProblemKind,
     ResetPolicy,
     SdkFailure,
+    StreamRequest,
     SyncRole,
     Watchdog,
-    burst_call_budget_s,
+    camera_link_mb_s,
     classify_sdk_error,
     map_devices,
     map_sdk_error,
+    plan_bandwidth,
     plan_groups,
-    reset_worthy,
+    usb_controller_of,
 )
+from cameras.live.plan import NETWORK
+from cameras.live.streams import ExposureSettle, StreamState
 from cameras.recording import Recording
-
-# --------------------------------------------------------------------------------------------
-# The fake SDK
-
-FAKE_SIZE = (424, 240)  # width, height of both fake streams
-FAKE_PROFILE = StreamProfile(*FAKE_SIZE, *FAKE_SIZE, fps=30, depth_units_m=0.001)
-FAKE_DEPTH_SCALE = 0.001
-FAKE_TEMPERATURE_C = 41.5
-FRAME_INTERVAL_MS = 1000.0 / 30
-BOOTH_SERIALS = ("213622070101", "213622070102", "213622070103", "213622070104")
-UNKNOWN_SERIAL = "999999999999"
-COLOR_FROM_DEPTH = np.array(
-    [[1.0, 0.0, 0.0, 0.015], [0.0, 1.0, 0.0, 0.0002], [0.0, 0.0, 1.0, -0.0001], [0.0, 0.0, 0.0, 1.0]]
+from tests.cameras.fake_realsense import (
+    BOOTH_SERIALS,
+    COLOR_FROM_DEPTH,
+    EXPOSURE_STEPS,
+    FAKE_DEPTH_SCALE,
+    FAKE_SIZE,
+    FAKE_TEMPERATURE_C,
+    FakeBooth,
+    fake_images,
+    fake_rs,
+    no_sdk,
+    write_state,
 )
 
-
-class Token(str):
-    """An SDK enum value: ``str(rs.option.depth_units)`` is ``"option.depth_units"``."""
-
-
-def _tokens(kind: str, names: str) -> SimpleNamespace:
-    return SimpleNamespace(**{name: Token(f"{kind}.{name}") for name in names.split()})
-
-
-@dataclass(frozen=True)
-class FakeBooth:
-    """What the fake SDK's USB bus holds and how its devices misbehave.
-
-    ``faults`` apply on every burst (VANISH unplugs the camera for good after ``after_frames``);
-    ``usb_state`` is a JSON file ``{"unplugged": [...], "incomplete": [...]}`` read on every
-    enumeration, so a test can unplug and replug a camera in the running camera process;
-    ``reset_log`` gets one line per ``hardware_reset``; ``hang_on_stop`` cameras never return from
-    ``pipeline.stop()``; ``crash_on_start`` cameras kill the process in ``pipeline.start()``;
-    ``start_errors`` maps a serial to the RuntimeError message its start raises.
-    """
-
-    serials: tuple[str, ...] = BOOTH_SERIALS
-    faults: tuple[Fault, ...] = ()
-    usb_state: str | None = None
-    reset_log: str | None = None
-    hang_on_stop: tuple[str, ...] = ()
-    crash_on_start: tuple[str, ...] = ()
-    start_errors: tuple[tuple[str, str], ...] = ()
-
-
-def fake_images(serial: str) -> tuple[np.ndarray, np.ndarray]:
-    """Depth (uint16) and colour (uint8 RGB) images that differ per camera."""
-    width, height = FAKE_SIZE
-    seed = int(serial[-4:])
-    depth = (800 + seed % 97 + np.add.outer(np.arange(height), np.arange(width)) % 200).astype(np.uint16)
-    color = np.zeros((height, width, 3), dtype=np.uint8)
-    color[..., 1] = (seed * 7) % 256
-    color[..., 0] = np.arange(width, dtype=np.uint8)[None, :]
-    return depth, color
-
-
-class FakeFrame:
-    def __init__(self, image: np.ndarray, stamp_ms: float, number: int) -> None:
-        self.image, self.stamp_ms, self.number = image, stamp_ms, number
-
-    def get_data(self) -> np.ndarray:
-        return self.image
-
-    def get_timestamp(self) -> float:
-        return self.stamp_ms
-
-    def get_frame_number(self) -> int:
-        return self.number
-
-    def get_frame_timestamp_domain(self) -> Token:
-        return Token("timestamp_domain.hardware_clock")
-
-
-class FakeFrameset:
-    def __init__(self, depth: FakeFrame, color: FakeFrame) -> None:
-        self.depth, self.color = depth, color
-
-    def get_depth_frame(self) -> FakeFrame:
-        return self.depth
-
-    def get_color_frame(self) -> FakeFrame:
-        return self.color
-
-
-class FakeStreamProfile:
-    def __init__(self, kind: str) -> None:
-        self.kind = kind
-
-    def as_video_stream_profile(self) -> FakeStreamProfile:
-        return self
-
-    def get_intrinsics(self) -> SimpleNamespace:
-        width, height = FAKE_SIZE
-        model = "brown_conrady" if self.kind == "depth" else "inverse_brown_conrady"
-        return SimpleNamespace(
-            width=width,
-            height=height,
-            fx=300.0,
-            fy=301.0,
-            ppx=width / 2,
-            ppy=height / 2,
-            model=Token(f"distortion.{model}"),
-            coeffs=[0.01, -0.02, 0.0, 0.0, 0.001],
-        )
-
-    def get_extrinsics_to(self, other: FakeStreamProfile) -> SimpleNamespace:
-        matrix = COLOR_FROM_DEPTH if (self.kind, other.kind) == ("depth", "color") else np.eye(4)
-        return SimpleNamespace(rotation=matrix[:3, :3].T.ravel().tolist(), translation=matrix[:3, 3].tolist())
-
-    def fps(self) -> int:
-        return 30
-
-
-class FakePipelineProfile:
-    def get_stream(self, stream: Token) -> FakeStreamProfile:
-        return FakeStreamProfile(stream.rsplit(".", 1)[-1])
-
-
-class FakeSensor:
-    def __init__(self, rs: FakeRealSense, serial: str, kind: str) -> None:
-        self.rs, self.serial, self.kind = rs, serial, kind
-
-    def is_depth_sensor(self) -> bool:
-        return self.kind == "depth"
-
-    def is_color_sensor(self) -> bool:
-        return self.kind == "color"
-
-    def supports(self, option: Token) -> bool:
-        return option in vars(self.rs.option).values()
-
-    def set_option(self, option: Token, value: float) -> None:
-        self.rs.options_set.append((self.serial, option.rsplit(".", 1)[-1], value))
-
-    def get_option(self, option: Token) -> float:
-        return FAKE_TEMPERATURE_C
-
-    def as_depth_sensor(self) -> FakeSensor:
-        return self
-
-    def get_depth_scale(self) -> float:
-        return FAKE_DEPTH_SCALE
-
-
-class FakeDevice:
-    def __init__(self, rs: FakeRealSense, serial: str, complete: bool) -> None:
-        self.rs, self.serial, self.complete = rs, serial, complete
-        self.sensors = [FakeSensor(rs, serial, "depth")] + ([FakeSensor(rs, serial, "color")] if complete else [])
-
-    def get_info(self, key: Token) -> str:
-        values = {
-            "serial_number": self.serial,
-            "name": "Intel RealSense D415",
-            "firmware_version": "05.16.00.01",
-            "product_id": "0AD3",
-            "usb_type_descriptor": "3.2",
-        }
-        return values[key.rsplit(".", 1)[-1]]
-
-    def supports(self, key: Token) -> bool:
-        return True
-
-    def query_sensors(self) -> list[FakeSensor]:
-        return self.sensors
-
-    def first_depth_sensor(self) -> FakeSensor:
-        return self.sensors[0]
-
-    def hardware_reset(self) -> None:
-        self.rs.resets.append(self.serial)
-        if self.rs.spec.reset_log:
-            with open(self.rs.spec.reset_log, "a", encoding="utf-8") as log:
-                log.write(self.serial + "\n")
-
-
-class FakeContext:
-    def __init__(self, rs: FakeRealSense) -> None:
-        self.rs = rs
-
-    def query_devices(self) -> list[FakeDevice]:
-        unplugged, incomplete = set(self.rs.unplugged), set()
-        if self.rs.spec.usb_state and os.path.exists(self.rs.spec.usb_state):
-            with open(self.rs.spec.usb_state, encoding="utf-8") as state:
-                usb = json.load(state)
-            unplugged |= set(usb.get("unplugged", ()))
-            incomplete = set(usb.get("incomplete", ()))
-        missing = {f.serial for f in self.rs.spec.faults if f.kind == FaultKind.MISSING}
-        return [
-            FakeDevice(self.rs, serial, serial not in incomplete)
-            for serial in self.rs.spec.serials
-            if serial not in unplugged | missing
-        ]
-
-
-class FakeConfig:
-    def __init__(self) -> None:
-        self.serial = ""
-        self.streams: list[tuple[str, int, int, str, int]] = []
-
-    def enable_device(self, serial: str) -> None:
-        self.serial = serial
-
-    def enable_stream(self, stream: Token, width: int, height: int, fmt: Token, fps: int) -> None:
-        self.streams.append((stream, width, height, fmt, fps))
-
-
-class FakePipeline:
-    """An rs.pipeline: start, try_wait_for_frames, stop. Deliberately without wait_for_frames."""
-
-    def __init__(self, rs: FakeRealSense, context: FakeContext) -> None:
-        self.rs, self.context = rs, context
-        self.serial = ""
-        self.delivered = 0
-
-    def start(self, config: FakeConfig) -> FakePipelineProfile:
-        serial = config.serial
-        self.rs.calls.append(("start", serial))
-        if serial in self.rs.spec.crash_on_start:
-            os._exit(139)  # librealsense segfaulting in start()
-        errors = dict(self.rs.spec.start_errors)
-        if serial in errors:
-            raise RuntimeError(errors[serial])
-        if serial not in {d.serial for d in self.context.query_devices()}:
-            raise RuntimeError("No device connected")
-        if any((width, height) != FAKE_SIZE for _, width, height, _, _ in config.streams):
-            raise RuntimeError("Couldn't resolve requests")
-        self.serial = serial
-        return FakePipelineProfile()
-
-    def try_wait_for_frames(self, timeout_ms: int) -> tuple[bool, FakeFrameset | None]:
-        fault = next((f for f in self.rs.spec.faults if f.serial == self.serial), None)
-        if fault is not None and self.delivered >= fault.after_frames:
-            if fault.kind == FaultKind.VANISH:
-                self.rs.unplugged.add(self.serial)
-            return False, None
-        if self.serial not in {d.serial for d in self.context.query_devices()}:
-            return False, None  # unplugged through the usb_state file
-        depth, color = fake_images(self.serial)
-        stamp = 1000.0 + FRAME_INTERVAL_MS * self.delivered
-        number = 100 + self.delivered
-        self.delivered += 1
-        return True, FakeFrameset(FakeFrame(depth, stamp, number), FakeFrame(color, stamp + 0.5, number))
-
-    def stop(self) -> None:
-        self.rs.calls.append(("stop", self.serial))
-        if self.serial in self.rs.spec.hang_on_stop:
-            threading.Event().wait()  # librealsense's stop() deadlock: only the supervisor's kill ends it
-
-
-class FakeRealSense:
-    """The part of the pyrealsense2 module the live backend uses."""
-
-    def __init__(self, spec: FakeBooth) -> None:
-        self.spec = spec
-        self.stream = _tokens("stream", "depth color")
-        self.format = _tokens("format", "z16 rgb8")
-        self.option = _tokens(
-            "option", "depth_units visual_preset emitter_enabled inter_cam_sync_mode asic_temperature"
-        )
-        self.camera_info = _tokens("camera_info", "serial_number name firmware_version product_id usb_type_descriptor")
-        self.rs400_visual_preset = SimpleNamespace(custom=0, default=1, hand=2, high_accuracy=3, high_density=4)
-        self.unplugged: set[str] = set()
-        self.calls: list[tuple[str, str]] = []
-        self.options_set: list[tuple[str, str, float]] = []
-        self.resets: list[str] = []
-
-    def context(self) -> FakeContext:
-        return FakeContext(self)
-
-    def config(self) -> FakeConfig:
-        return FakeConfig()
-
-    def pipeline(self, context: FakeContext) -> FakePipeline:
-        return FakePipeline(self, context)
-
-
-def fake_rs(spec: FakeBooth) -> FakeRealSense:
-    """The rs_loader of the tests: ``functools.partial(fake_rs, spec)`` pickles into the camera process."""
-    return FakeRealSense(spec)
-
-
-def no_sdk() -> Any:
-    raise ImportError("No module named 'pyrealsense2'")
-
-
-# --------------------------------------------------------------------------------------------
-# Helpers
-
+UNKNOWN_SERIAL = "999999999999"
+FAKE_PROFILE = StreamProfile(*FAKE_SIZE, *FAKE_SIZE, fps=30, depth_units_m=0.001)
+WARMUP_FRAMES = 3
+DEADLINE_S = 30.0  # every wait for an outcome; generous: the machine is shared and loaded
 QUICK_TIMING = LiveTiming(
     frame_timeout_s=0.5,
-    start_timeout_s=1.0,
+    start_timeout_s=2.0,
     stop_timeout_s=0.5,
     enumerate_timeout_s=5.0,
-    ipc_margin_s=0.5,
+    ipc_margin_s=5.0,  # a loaded test machine answers slowly; this bounds hang detection only
     kill_grace_s=1.0,
     replug_settle_s=0.0,
+    poll_s=0.1,
+    monitor_s=0.2,
+    stall_s=1.0,
+    busy_retry_s=0.3,
+    retry_max_s=0.5,
+    incomplete_grace_s=0.5,
+    temperature_s=0.5,
 )
+
+__all__ = ["QUICK_TIMING", "FakeBooth", "fake_rs", "settings"]  # the backend contract's live booth uses these
 
 
 class FakeClock:
@@ -362,54 +103,101 @@ def booth_of(serials: tuple[str, ...] = BOOTH_SERIALS) -> BoothConfig:
     return BoothConfig(rows=(serials,), reference=serials[0])
 
 
-def settings(group_size: int = 1, hardware_sync: bool = False, max_resets_per_day: int = 3) -> CaptureSettings:
+def settings(group_size: int | None = None, hardware_sync: bool = False, max_resets_per_day: int = 3,
+             usb_controller_mb_s: float = 300.0) -> CaptureSettings:
     return CaptureSettings(
         frames=2,
         group_size=group_size,
         hardware_sync=hardware_sync,
         frame_timeout_s=QUICK_TIMING.frame_timeout_s,
-        warmup_frames=1,
+        warmup_frames=WARMUP_FRAMES,
         max_resets_per_day=max_resets_per_day,
         profile=FAKE_PROFILE,
+        usb_controller_mb_s=usb_controller_mb_s,
     )
 
 
-def live_backend(
-    spec: FakeBooth,
-    booth: BoothConfig | None = None,
-    capture: CaptureSettings | None = None,
-    timing: LiveTiming = QUICK_TIMING,
-    clock: FakeClock | None = None,
-) -> LiveBackend:
-    return LiveBackend(
-        booth or booth_of(),
-        capture or settings(),
-        rs_loader=functools.partial(fake_rs, spec),
-        timing=timing,
-        clock=clock or time.monotonic,
-    )
+def wait_for(condition: Callable[[], Any], what: str, deadline_s: float = DEADLINE_S) -> Any:
+    """Poll ``condition`` until it returns something truthy; fail naming ``what`` after the deadline."""
+    deadline = time.monotonic() + deadline_s
+    while time.monotonic() < deadline:
+        if value := condition():
+            return value
+        time.sleep(0.05)
+    pytest.fail(f"not within {deadline_s:g} s: {what}")
 
 
-@dataclass
-class Events:
-    seen: list[tuple[Any, ...]] = field(default_factory=list)
-
-    def __call__(self, *event: Any) -> None:
-        self.seen.append(event)
-
-    def results(self) -> dict[str, Any]:
-        return {event[1]: event[2] for event in self.seen if event[0] == "result"}
-
-    def kinds(self) -> list[tuple[str, str]]:
-        return [(event[0], event[1]) for event in self.seen if event[0] != "tick"]
+def request_of(serials: tuple[str, ...] = BOOTH_SERIALS, **changes: Any) -> StreamRequest:
+    request = StreamRequest(serials, FAKE_PROFILE, WARMUP_FRAMES, False, None, 300.0, QUICK_TIMING)
+    return replace(request, **changes)
 
 
-def server_capture(spec: FakeBooth, serials: tuple[str, ...], sync: bool = False) -> tuple[FakeRealSense, Events]:
-    rs = fake_rs(spec)
-    events = Events()
-    group = plan_groups(serials, len(serials), sync)[0]
-    CameraServer(rs).handle("capture", (group, 2, FAKE_PROFILE, 1, 0.5), events)
-    return rs, events
+@pytest.fixture
+def open_server() -> Iterator[Callable[..., tuple[CameraServer, Any]]]:
+    """Opens a CameraServer in this process on a fake SDK; closes every one it opened."""
+    opened: list[CameraServer] = []
+
+    def make(spec: FakeBooth, **changes: Any) -> tuple[CameraServer, Any]:
+        rs = fake_rs(spec)
+        server = CameraServer(rs)
+        opened.append(server)
+        server.open(request_of(spec.serials, **changes))
+        return server, rs
+
+    yield make
+    for server in opened:
+        server.close()
+
+
+def streams(server: CameraServer) -> dict[str, Any]:
+    return {serial: camera.stream for serial, camera in server.status().cameras.items() if camera.stream}
+
+
+def problem_of(server: CameraServer, serial: str) -> Any:
+    stream = streams(server).get(serial)
+    return stream.problem if stream is not None else None
+
+
+def all_streaming(server: CameraServer, serials: tuple[str, ...] = BOOTH_SERIALS) -> bool:
+    current = streams(server)
+    return all(serial in current and current[serial].state == StreamState.STREAMING and current[serial].problem is None
+               for serial in serials)
+
+
+def capture(server: CameraServer, serials: tuple[str, ...] = BOOTH_SERIALS, frames: int = 2) -> dict[str, Any]:
+    results: dict[str, Any] = {}
+    server.capture(serials, frames, lambda *event: results.__setitem__(event[1], event[2]))
+    return results
+
+
+def log_lines(path: Path, prefix: str) -> list[str]:
+    if not path.exists():
+        return []
+    return [line.split()[1] for line in path.read_text().splitlines() if line.startswith(prefix)]
+
+
+def live_backend(spec: FakeBooth, booth: BoothConfig | None = None, capture_settings: CaptureSettings | None = None,
+                 timing: LiveTiming = QUICK_TIMING, clock: Callable[[], float] = time.monotonic) -> LiveBackend:
+    return LiveBackend(booth or booth_of(spec.serials), capture_settings or settings(),
+                       rs_loader=functools.partial(fake_rs, spec), timing=timing, clock=clock)
+
+
+@pytest.fixture
+def backends() -> Iterator[Callable[..., LiveBackend]]:
+    built: list[LiveBackend] = []
+
+    def make(spec: FakeBooth, **kwargs: Any) -> LiveBackend:
+        backend = live_backend(spec, **kwargs)
+        built.append(backend)
+        return backend
+
+    yield make
+    for backend in built:
+        backend.close()
+
+
+def backend_capture(backend: LiveBackend, frames: int = 2) -> dict[str, Recording | CameraDeviceError]:
+    return {r.serial: r.recording or r.error for r in backend.capture(1, frames).results}
 
 
 # --------------------------------------------------------------------------------------------
@@ -446,15 +234,57 @@ def test_device_map_names_missing_and_unknown_cameras_by_serial() -> None:
     assert "missing: a2, b1" in mapped.describe() and "not in booth.toml: zz" in mapped.describe()
 
 
-def test_timeouts_bound_every_silence_and_the_worst_case_burst() -> None:
+def test_timeouts_bound_every_silence() -> None:
     timing = LiveTiming(frame_timeout_s=2.0, start_timeout_s=10.0, stop_timeout_s=5.0, ipc_margin_s=2.0)
 
-    assert timing.message_timeout_s == 12.0
-    assert burst_call_budget_s(timing, cameras=2, frames=4) == 2 * (10.0 + 4 * 2.0 + 5.0)
+    assert timing.message_timeout_s == 12.0, "a start holds the GIL: the longest silence is a start"
+    assert timing.stuck_s == 6.0, "a wait twice its timeout plus margin is blocked in the SDK"
+
+
+@pytest.mark.parametrize(
+    ("port", "controller"),
+    [
+        ("/sys/devices/pci0000:00/0000:00:14.0/usb2/2-1/2-1:1.0/video4linux/video0", "0000:00:14.0"),
+        ("/sys/devices/pci0000:00/0000:00:1c.4/0000:05:00.0/usb4/4-2/4-2.3/4-2.3:1.0/video4linux/video6",
+         "0000:05:00.0"),  # a PCIe card behind a bridge: the card is the controller, not the bridge
+        ("/sys/devices/pci0000:00/0000:00:14.0/usb3/3-1", "0000:00:14.0"),
+        (r"\\?\usb#vid_8086&pid_0b07&mi_00#6&2b1a3c&0&0000#{e5323777-f976-4f5b-9b55-b94699c46e44}", ""),
+        ("", ""),
+    ],
+)
+def test_the_usb_controller_comes_from_the_physical_port(port: str, controller: str) -> None:
+    assert usb_controller_of(port) == controller
+    assert usb_controller_of(port, "DDS") == NETWORK
+
+
+def test_a_camera_needs_its_pixels_times_two_bytes_times_fps_of_its_link() -> None:
+    assert camera_link_mb_s(StreamProfile(848, 480, 848, 480, fps=15)) == pytest.approx(24.42, abs=0.01)
+    assert camera_link_mb_s(StreamProfile(848, 480, 848, 480, fps=30)) == pytest.approx(48.84, abs=0.01)
+
+
+def test_the_bandwidth_plan_streams_what_each_controller_carries_and_groups_the_rest() -> None:
+    serials = [f"cam{index:02d}" for index in range(12)]
+    at_30 = StreamProfile(848, 480, 848, 480, fps=30)
+    at_15 = replace(at_30, fps=15)
+
+    one = plan_bandwidth([(s, "0000:00:14.0") for s in serials], at_30, 300.0)
+    assert one.streaming == () and [len(g.serials) for g in one.groups] == [6, 6], "6 x 48.8 MB/s fit in 300"
+    assert "over budget" in one.describe()
+    assert plan_bandwidth([(s, "0000:00:14.0") for s in serials], at_15, 300.0).streaming == tuple(serials)
+    three = plan_bandwidth([(s, f"0000:0{i // 4}:00.0") for i, s in enumerate(serials)], at_30, 300.0)
+    assert three.streaming == tuple(serials) and not three.groups
+    capped = plan_bandwidth([(s, "0000:00:14.0") for s in serials], at_30, 300.0, group_size=4)
+    assert [len(g.serials) for g in capped.groups] == [4, 4, 4]
+    unknown = plan_bandwidth([(s, "") for s in serials], at_30, 300.0)
+    assert unknown.streaming == tuple(serials), "an unknown controller never forces the fallback on a guess"
+    network = plan_bandwidth([(s, NETWORK) for s in serials], at_30, 300.0)
+    assert network.streaming == tuple(serials), "DDS cameras use their host's USB"
+    synced = plan_bandwidth([(s, NETWORK) for s in serials[:3]], at_30, 300.0, hardware_sync=True)
+    assert [synced.role_of(s) for s in serials[:3]] == [SyncRole.MASTER, SyncRole.SLAVE, SyncRole.SLAVE]
 
 
 # --------------------------------------------------------------------------------------------
-# Error mapping
+# Error mapping: the SDK's fault model
 
 
 @pytest.mark.parametrize(
@@ -462,7 +292,9 @@ def test_timeouts_bound_every_silence_and_the_worst_case_burst() -> None:
     [
         ("Frame didn't arrive within 5000", SdkFailure.TIMEOUT, FrameTimeoutError),
         ("xioctl(VIDIOC_S_FMT) failed Last Error: Device or resource busy", SdkFailure.BUSY, CameraUnavailableError),
-        ("failed to set power state", SdkFailure.BUSY, CameraUnavailableError),
+        ("failed to set power state", SdkFailure.POWER_STATE, CameraUnavailableError),
+        ("acquire: Cannot open '/dev/video0 Last Error: No such file or directory", SdkFailure.ENUMERATING,
+         CameraUnavailableError),
         ("get_xu(id=2) failed! Last Error: No such device", SdkFailure.DISCONNECTED, CameraUnavailableError),
         ("No device connected", SdkFailure.DISCONNECTED, CameraUnavailableError),
         ("Couldn't resolve requests", SdkFailure.UNSUPPORTED, CameraConfigError),
@@ -483,21 +315,28 @@ def test_sdk_errors_map_to_camera_errors_naming_the_serial(
     assert mapped.__cause__ is sdk_error
 
 
-def test_only_listed_cameras_that_did_not_refuse_the_profile_are_reset() -> None:
-    assert reset_worthy(FrameTimeoutError("a", "no frame"), enumerated=True)
-    assert not reset_worthy(FrameTimeoutError("a", "no frame"), enumerated=False)
-    assert not reset_worthy(CameraConfigError("a", "Couldn't resolve requests"), enumerated=True)
+def test_the_fault_model_names_the_action_to_take() -> None:
+    usb2 = map_sdk_error("a", RuntimeError("Couldn't resolve requests"), "start", usb_type="2.1")
+    assert isinstance(usb2, CameraConfigError)
+    assert "USB 2.1 link" in usb2.message and "replug it into a USB 3 port or check the cable" in usb2.message
+    settings_problem = map_sdk_error("a", RuntimeError("Couldn't resolve requests"), "start", usb_type="3.2")
+    assert "booth.toml [capture]" in settings_problem.message and "USB" not in settings_problem.message
+    busy = map_sdk_error("a", RuntimeError("Device or resource busy"), "start")
+    assert "in use by another process" in busy.message and "never reset" in busy.message
+    power = map_sdk_error("a", RuntimeError("failed to set power state"), "start")
+    assert "retried once, then a hardware reset" in power.message
 
 
 # --------------------------------------------------------------------------------------------
-# Reset policy and replug tracking
+# Reset policy, replug tracking, exposure settling
 
 
-def test_one_reset_per_failure_until_a_good_burst() -> None:
+def test_one_reset_per_failure_until_it_streams_again() -> None:
     policy = ResetPolicy(max_per_day=5, clock=FakeClock())
 
     assert policy.claim("a")
     assert not policy.claim("a"), "a second reset within the same failure"
+    assert policy.exhausted("a")
     assert policy.claim("b"), "the cap is per camera"
     policy.succeeded("a")
     assert policy.claim("a")
@@ -522,13 +361,17 @@ def test_a_replugged_camera_is_used_once_complete_and_settled() -> None:
     tracker = DeviceTracker(settle_s=3.0, clock=clock)
     tracker.update({"a": True, "b": True})
     assert tracker.usable("a"), "cameras present at start are settled"
+    assert tracker.appearances("a") == 1
 
     tracker.update({"b": True})
     assert not tracker.usable("a") and tracker.why_not("a") == "not connected"
     tracker.update({"a": False, "b": True})
     assert "re-enumerating" in tracker.why_not("a")
+    clock.now += 2.0
+    assert tracker.incomplete_for_s("a") == 2.0
     tracker.update({"a": True, "b": True})
     assert not tracker.usable("a") and "reappeared" in tracker.why_not("a")
+    assert tracker.appearances("a") == 2, "a replug counts as a new appearance"
     clock.now += 3.0
     assert tracker.usable("a") and tracker.why_not("a") == ""
 
@@ -537,157 +380,393 @@ def test_a_replugged_camera_is_used_once_complete_and_settled() -> None:
     assert not tracker.usable("b")
 
 
+def test_the_tracker_is_safe_to_update_from_one_thread_while_others_read() -> None:
+    tracker = DeviceTracker(settle_s=0.0)
+    stop = threading.Event()
+    errors: list[BaseException] = []
+
+    def update() -> None:
+        flip = False
+        while not stop.is_set():
+            tracker.update({f"s{i}": flip for i in range(50)})
+            flip = not flip
+
+    def read() -> None:
+        try:
+            while not stop.is_set():
+                for i in range(50):
+                    tracker.usable(f"s{i}")
+                    tracker.why_not(f"s{i}")
+        except BaseException as error:  # a dict changing size mid-iteration, before the lock
+            errors.append(error)
+
+    threads = [threading.Thread(target=update)] + [threading.Thread(target=read) for _ in range(2)]
+    for thread in threads:
+        thread.start()
+    time.sleep(0.3)
+    stop.set()
+    for thread in threads:
+        thread.join()
+    assert not errors
+
+
+def test_frames_count_after_the_warm_up_or_once_the_exposure_held_steady() -> None:
+    blind = ExposureSettle(warmup_frames=30)
+    assert [blind.add((None, None)) for _ in range(30)] == [False] * 29 + [True], "no metadata: 30 frames"
+
+    converging = ExposureSettle(warmup_frames=30)
+    exposures = [33_000.0 * 0.8**i for i in range(8)] + [5_500.0] * 10
+    settled_at = next(i for i, e in enumerate(exposures, start=1) if converging.add((e, e)))
+    assert 8 < settled_at <= 8 + 5, "the exposure held for 5 frames after converging"
+
+    hunting = ExposureSettle(warmup_frames=30)
+    swings = [(10_000.0 if i % 2 else 12_000.0, None) for i in range(30)]
+    assert [hunting.add(e) for e in swings].index(True) == 29, "an exposure still moving waits for the warm-up"
+
+
 # --------------------------------------------------------------------------------------------
-# The camera process's SDK side, in this process
+# The camera process's SDK side (CameraServer), in this process
 
 
-def test_a_group_starts_one_at_a_time_with_sync_roles_and_stops_after_its_burst() -> None:
-    serials = BOOTH_SERIALS[:3]
+def test_every_camera_streams_and_a_capture_takes_the_frames_that_arrive_after_it(open_server: Any) -> None:
+    server, _rs = open_server(FakeBooth())
+    wait_for(lambda: all_streaming(server), "every camera streaming")
+    before = {serial: server.latest(serial).depth_frame_number for serial in BOOTH_SERIALS}
 
-    rs, events = server_capture(FakeBooth(), serials, sync=True)
+    results = capture(server)
 
-    kinds = events.kinds()
-    assert kinds[:3] == [("started", s) for s in serials], "every pipeline started before any frame is taken"
-    assert kinds[-3:] == [("stopped", s) for s in serials]
-    assert [call for call in rs.calls if call[0] == "start"] == [("start", s) for s in serials]
-    sync = [(serial, value) for serial, option, value in rs.options_set if option == "inter_cam_sync_mode"]
-    assert sync == [(serials[0], 1.0), (serials[1], 2.0), (serials[2], 2.0)]
-    assert (serials[0], "depth_units", FAKE_DEPTH_SCALE) in rs.options_set
-    assert (serials[0], "emitter_enabled", 1.0) in rs.options_set
-
-
-def test_a_burst_is_a_recording_with_the_device_calibration() -> None:
-    serial = BOOTH_SERIALS[0]
-
-    _, events = server_capture(FakeBooth(), (serial,))
-
-    recording = events.results()[serial]
-    assert isinstance(recording, Recording)
-    depth, color = fake_images(serial)
-    assert recording.serial == serial and recording.depth_scale == FAKE_DEPTH_SCALE
-    assert len(recording.depth.images) == 2, "the warm-up frame is dropped"
-    assert np.array_equal(recording.depth.images[0], depth) and np.array_equal(recording.color.images[0], color)
-    assert recording.depth.frame_numbers == (101, 102)
-    assert recording.depth_intrinsics.width == FAKE_SIZE[0]
-    assert np.allclose(recording.color_from_depth, COLOR_FROM_DEPTH)
-    stats = next(event[3] for event in events.seen if event[0] == "result")
-    assert stats.temperature_c == FAKE_TEMPERATURE_C and stats.dropped_frames == 0
+    for serial in BOOTH_SERIALS:
+        recording = results[serial]
+        assert isinstance(recording, Recording), recording
+        depth, color = fake_images(serial)
+        assert recording.serial == serial and recording.depth_scale == FAKE_DEPTH_SCALE
+        assert len(recording.depth.images) == 2 and len(recording.color.images) == 2
+        assert np.array_equal(recording.depth.images[0], depth) and np.array_equal(recording.color.images[0], color)
+        assert min(recording.depth.frame_numbers) > before[serial], "frames from before the request are not taken"
+        assert np.all(np.diff(recording.depth.frame_numbers) > 0)
+        assert recording.depth_intrinsics.width == FAKE_SIZE[0]
+        assert np.allclose(recording.color_from_depth, COLOR_FROM_DEPTH)
+    counters = streams(server)
+    assert all(counters[s].starts == 1 and counters[s].stops == 0 for s in BOOTH_SERIALS), "a capture starts nothing"
 
 
-def test_an_unplug_mid_burst_and_a_frame_timeout_name_their_cameras_and_spare_the_others() -> None:
-    vanish, stall, fine = BOOTH_SERIALS[:3]
-    spec = FakeBooth(
-        faults=(Fault(vanish, FaultKind.VANISH, after_frames=2), Fault(stall, FaultKind.TIMEOUT, after_frames=1))
-    )
+def test_the_preset_is_applied_before_depth_units_and_the_emitter(open_server: Any) -> None:
+    profile = replace(FAKE_PROFILE, visual_preset="high_accuracy")
+    server, rs = open_server(FakeBooth(serials=BOOTH_SERIALS[:1]), profile=profile)
+    wait_for(lambda: all_streaming(server, BOOTH_SERIALS[:1]), "the camera streaming")
 
-    _, events = server_capture(spec, (vanish, stall, fine))
-
-    results = events.results()
-    assert isinstance(results[vanish], CameraUnavailableError) and "unplugged during the burst" in str(results[vanish])
-    assert isinstance(results[stall], FrameTimeoutError) and stall in str(results[stall])
-    assert isinstance(results[fine], Recording)
-    assert [s for kind, s in events.kinds() if kind == "stopped"] == [vanish, stall, fine]
+    order = [option for _, option, _ in rs.options_set]
+    assert order.index("visual_preset") < order.index("depth_units") < order.index("emitter_enabled")
+    assert (BOOTH_SERIALS[0], "depth_units", FAKE_DEPTH_SCALE) in rs.options_set
 
 
-def test_start_failures_are_mapped_per_camera() -> None:
-    busy, fine = BOOTH_SERIALS[:2]
-    spec = FakeBooth(start_errors=((busy, "xioctl(VIDIOC_S_FMT) failed Last Error: Device or resource busy"),))
+def test_an_unknown_preset_is_a_settings_problem_named_by_camera(open_server: Any) -> None:
+    profile = replace(FAKE_PROFILE, visual_preset="no_such_preset")
+    server, _ = open_server(FakeBooth(serials=BOOTH_SERIALS[:1]), profile=profile)
 
-    _, events = server_capture(spec, (busy, fine))
-    results = events.results()
-    assert isinstance(results[busy], CameraUnavailableError) and "busy" in str(results[busy])
-    assert isinstance(results[fine], Recording)
-
-    rs = fake_rs(FakeBooth())
-    events = Events()
-    wrong = StreamProfile(1280, 720, 1280, 720)
-    CameraServer(rs).handle("capture", (plan_groups([fine], 1, False)[0], 2, wrong, 0, 0.5), events)
-    assert isinstance(events.results()[fine], CameraConfigError)
-    events = Events()
-    preset = StreamProfile(*FAKE_SIZE, *FAKE_SIZE, visual_preset="no_such_preset")
-    CameraServer(rs).handle("capture", (plan_groups([fine], 1, False)[0], 2, preset, 0, 0.5), events)
-    assert "no_such_preset" in str(events.results()[fine])
+    problem = wait_for(lambda: problem_of(server, BOOTH_SERIALS[0]), "the preset refused")
+    assert "no_such_preset" in problem.detail and "booth.toml [capture]" in problem.action
 
 
-def test_enumeration_reports_incomplete_devices(tmp_path: Path) -> None:
+def test_previews_read_the_ring_buffer_and_never_start_or_stop_a_camera(open_server: Any) -> None:
+    server, _ = open_server(FakeBooth())
+    wait_for(lambda: all_streaming(server), "every camera streaming")
+
+    frames = [server.latest(serial) for _ in range(10) for serial in BOOTH_SERIALS]
+
+    assert all(frame is not None and frame.color_rgb is not None for frame in frames)
+    assert np.array_equal(frames[0].depth_raw, fake_images(BOOTH_SERIALS[0])[0])
+    counters = streams(server)
+    assert {(c.starts, c.stops, c.restarts) for c in counters.values()} == {(1, 0, 0)}
+
+
+def test_hardware_sync_makes_the_first_streaming_camera_master(open_server: Any) -> None:
+    server, rs = open_server(FakeBooth(serials=BOOTH_SERIALS[:3]), hardware_sync=True)
+    wait_for(lambda: all_streaming(server, BOOTH_SERIALS[:3]), "every camera streaming")
+
+    sync = {serial: value for serial, option, value in rs.options_set if option == "inter_cam_sync_mode"}
+    assert sync == {BOOTH_SERIALS[0]: 1.0, BOOTH_SERIALS[1]: 2.0, BOOTH_SERIALS[2]: 2.0}
+
+
+def test_a_device_that_raises_while_listed_fails_alone(open_server: Any, tmp_path: Path) -> None:
     usb = tmp_path / "usb.json"
-    usb.write_text(json.dumps({"unplugged": [BOOTH_SERIALS[0]], "incomplete": [BOOTH_SERIALS[1]]}))
+    broken, *others = BOOTH_SERIALS
+    write_state(usb, listing_error=[broken])
+    server, _ = open_server(FakeBooth(usb_state=str(usb)))
 
-    listed = CameraServer(fake_rs(FakeBooth(usb_state=str(usb)))).handle("enumerate", (), Events())
+    wait_for(lambda: all_streaming(server, tuple(others)), "the other cameras streaming")
+    status = server.status()
+    assert "Cannot open '/dev/video0" in status.enumeration.unidentified[0]
+    assert not status.cameras[broken].listed
+    results = capture(server)
+    assert isinstance(results[broken], CameraUnavailableError)
+    assert all(isinstance(results[s], Recording) for s in others)
 
-    complete = {info.serial: ok for info, ok in listed}
-    assert complete == {BOOTH_SERIALS[1]: False, BOOTH_SERIALS[2]: True, BOOTH_SERIALS[3]: True}
+    write_state(usb, info_error=[broken])  # now its serial reads, but another field raises
+    problem = wait_for(lambda: (p := problem_of(server, broken)) and p.kind == ProblemKind.ENUMERATING and p,
+                       "the camera failed by serial")
+    assert "Cannot open" in problem.detail
+    write_state(usb)
+    wait_for(lambda: all_streaming(server), "the camera streaming once it lists cleanly")
+
+
+def test_framesets_missing_a_stream_are_skipped_and_counted(open_server: Any) -> None:
+    gappy, depth_only, *fine = BOOTH_SERIALS
+    server, _ = open_server(FakeBooth(missing_color_every=((gappy, 3), (depth_only, 1))))
+    wait_for(lambda: all_streaming(server, (gappy, *fine)), "the cameras with colour streaming")
+    problem = wait_for(lambda: problem_of(server, depth_only), "a camera without colour frames named")
+
+    results = capture(server)
+
+    assert isinstance(results[gappy], Recording) and len(results[gappy].color.images) == 2
+    assert streams(server)[gappy].skipped_framesets > 0
+    assert problem.kind == ProblemKind.NO_COLOR and "colour" in problem.detail
+    assert isinstance(results[depth_only], CameraConfigError) and "colour" in str(results[depth_only])
+    assert all(isinstance(results[s], Recording) for s in fine)
+
+
+def test_a_camera_without_a_colour_sensor_is_named_as_such(open_server: Any) -> None:
+    depth_only = BOOTH_SERIALS[0]
+    server, _ = open_server(FakeBooth(depth_only=(depth_only,)))
+    wait_for(lambda: all_streaming(server, BOOTH_SERIALS[1:]), "the other cameras streaming")
+
+    problem = wait_for(lambda: problem_of(server, depth_only), "the depth-only camera named")
+    results = capture(server)
+
+    assert problem.kind == ProblemKind.NO_COLOR and "colour sensor" in problem.detail
+    assert isinstance(results[depth_only], CameraConfigError) and "colour" in str(results[depth_only])
+
+
+def test_a_temperature_that_cannot_be_read_never_costs_a_recording(open_server: Any) -> None:
+    hot, cool = BOOTH_SERIALS[:2]
+    server, _ = open_server(FakeBooth(serials=(hot, cool), temperature_errors=(hot,)))
+    wait_for(lambda: all_streaming(server, (hot, cool)), "both cameras streaming")
+    wait_for(lambda: streams(server)[cool].temperature_c == FAKE_TEMPERATURE_C, "a temperature read")
+
+    results = capture(server, (hot, cool))
+
+    assert isinstance(results[hot], Recording) and isinstance(results[cool], Recording)
+    assert streams(server)[hot].temperature_c is None
+
+
+def test_a_usb2_link_is_named_and_not_retried_until_replugged(open_server: Any, tmp_path: Path) -> None:
+    usb, starts = tmp_path / "usb.json", tmp_path / "starts.log"
+    slow, fine = BOOTH_SERIALS[:2]
+    spec = FakeBooth(serials=(slow, fine), usb_types=((slow, "2.1"),), usb_state=str(usb), start_log=str(starts))
+    server, _ = open_server(spec)
+    wait_for(lambda: all_streaming(server, (fine,)), "the USB 3 camera streaming")
+
+    problem = wait_for(lambda: problem_of(server, slow), "the USB 2 camera named")
+    assert problem.kind == ProblemKind.USB2 and "USB 2.1" in problem.detail
+    assert "USB 3 port or check the cable" in problem.action
+    time.sleep(10 * QUICK_TIMING.poll_s)
+    assert log_lines(starts, "start").count(slow) == 1, "a USB 2 link does not change until it is replugged"
+    result = capture(server, (slow,))[slow]
+    assert isinstance(result, CameraConfigError) and "USB 3" in str(result)
+
+    write_state(usb, unplugged=[slow])
+    wait_for(lambda: not server.status().cameras[slow].listed, "the camera unplugged")
+    write_state(usb)
+    wait_for(lambda: log_lines(starts, "start").count(slow) == 2, "tried again after the replug")
+
+
+def test_a_busy_camera_is_in_use_by_another_process_and_never_reset(open_server: Any, tmp_path: Path) -> None:
+    usb, starts = tmp_path / "usb.json", tmp_path / "starts.log"
+    held, fine = BOOTH_SERIALS[:2]
+    write_state(usb, busy=[held])
+    server, rs = open_server(FakeBooth(serials=(held, fine), usb_state=str(usb), start_log=str(starts)))
+
+    problem = wait_for(lambda: problem_of(server, held), "the busy camera named")
+    assert problem.kind == ProblemKind.BUSY and "in use by another process" in problem.detail
+    wait_for(lambda: log_lines(starts, "start").count(held) >= 3, "the busy camera retried")
+    assert not server.status().cameras[held].reset_wanted and rs.resets == []
+
+    write_state(usb)
+    wait_for(lambda: all_streaming(server, (held, fine)), "streaming once the other process let go")
+
+
+def test_a_power_state_failure_is_retried_once_before_a_reset_is_asked_for(open_server: Any) -> None:
+    once, always, fine = BOOTH_SERIALS[:3]
+    spec = FakeBooth(serials=(once, always, fine), power_state_failures=((once, 1), (always, 100)))
+    server, rs = open_server(spec)
+
+    wait_for(lambda: all_streaming(server, (once, fine)), "the camera that failed once streams on its retry")
+    wait_for(lambda: server.status().cameras[always].reset_wanted, "a reset asked for after the retry failed")
+    assert not server.status().cameras[once].reset_wanted
+    assert rs.resets == [], "the camera process never resets on its own: the API process's policy decides"
+    assert streams(server)[always].problem.kind == ProblemKind.POWER_STATE
+
+    server.reset(always)
+    wait_for(lambda: all_streaming(server, (once, always, fine)), "streaming after the reset")
+    assert rs.resets == [always]
+
+
+def test_a_stalled_camera_has_its_stream_restarted_and_the_others_are_left_alone(
+    open_server: Any, tmp_path: Path
+) -> None:
+    usb = tmp_path / "usb.json"
+    stall, *others = BOOTH_SERIALS
+    server, _ = open_server(FakeBooth(usb_state=str(usb)))
+    wait_for(lambda: all_streaming(server), "every camera streaming")
+
+    write_state(usb, stalled=[stall])
+    wait_for(lambda: streams(server)[stall].restarts >= 1, "the stalled stream restarted")
+    assert streams(server)[stall].problem.kind == ProblemKind.STALLED
+    result = capture(server, (stall,))[stall]
+    assert isinstance(result, FrameTimeoutError) and stall in str(result)
+    write_state(usb)
+    wait_for(lambda: all_streaming(server), "streaming again")
+    assert all(streams(server)[s].restarts == 0 and streams(server)[s].starts == 1 for s in others)
+
+
+def test_a_wait_blocked_on_a_lost_camera_never_blocks_the_others(open_server: Any, tmp_path: Path) -> None:
+    usb = tmp_path / "usb.json"
+    lost, *others = BOOTH_SERIALS
+    server, _ = open_server(FakeBooth(usb_state=str(usb), blocking_wait=(lost,)))
+    wait_for(lambda: all_streaming(server), "every camera streaming")
+
+    write_state(usb, unplugged=[lost])  # its wait now ignores the timeout, as on a lost DDS device
+    wait_for(lambda: streams(server)[lost].sdk_call == "try_wait_for_frames" and
+             streams(server)[lost].in_sdk_s > QUICK_TIMING.stuck_s, "the lost camera's reader blocked")
+    results = capture(server)
+    assert all(isinstance(results[s], Recording) for s in others), "the others capture on"
+    assert isinstance(results[lost], CameraUnavailableError) and "disconnected" in str(results[lost])
+
+    write_state(usb)  # back: its wait returns, as a DDS device's does
+    wait_for(lambda: all_streaming(server), "streaming again")
+    assert isinstance(capture(server, (lost,))[lost], Recording)
+    assert all(streams(server)[s].restarts == 0 for s in others)
+
+
+def test_a_reader_wedged_in_the_sdk_is_replaced_once_its_camera_is_back(open_server: Any, tmp_path: Path) -> None:
+    usb = tmp_path / "usb.json"
+    wedged = BOOTH_SERIALS[0]
+    server, _ = open_server(FakeBooth(serials=BOOTH_SERIALS[:2], usb_state=str(usb), wedged_wait=(wedged,)))
+    wait_for(lambda: all_streaming(server, BOOTH_SERIALS[:2]), "both cameras streaming")
+    try:
+        write_state(usb, unplugged=[wedged])
+        wait_for(lambda: not server.status().cameras[wedged].listed, "the camera gone")
+        write_state(usb)
+
+        wait_for(lambda: streams(server)[wedged].replaced_readers >= 1, "a new reader for the camera that is back")
+        wait_for(lambda: all_streaming(server, BOOTH_SERIALS[:2]), "streaming again on the new reader")
+        assert isinstance(capture(server, (wedged,))[wedged], Recording)
+    finally:
+        write_state(usb, release=True)
+
+
+def test_where_the_plan_does_not_fit_cameras_are_started_per_capture_in_groups(
+    open_server: Any, tmp_path: Path
+) -> None:
+    starts = tmp_path / "starts.log"
+    per_camera = camera_link_mb_s(FAKE_PROFILE)
+    server, _ = open_server(FakeBooth(start_log=str(starts)), usb_controller_mb_s=2.5 * per_camera)
+
+    plan = wait_for(lambda: server.status().plan, "a plan")
+    assert plan.streaming == () and [g.serials for g in plan.groups] == [BOOTH_SERIALS[:2], BOOTH_SERIALS[2:]]
+    time.sleep(5 * QUICK_TIMING.poll_s)
+    assert log_lines(starts, "start") == [], "grouped cameras do not stream between captures"
+
+    results = capture(server)
+
+    assert all(isinstance(results[s], Recording) and len(results[s].depth.images) == 2 for s in BOOTH_SERIALS)
+    assert sorted(log_lines(starts, "start")) == sorted(BOOTH_SERIALS)
+    wait_for(lambda: sorted(log_lines(starts, "stop")) == sorted(BOOTH_SERIALS), "each stopped after its capture")
+    assert server.latest(BOOTH_SERIALS[0]) is not None, "a preview shows the last capture's frame"
+    assert sorted(log_lines(starts, "start")) == sorted(BOOTH_SERIALS), "the preview started nothing"
+
+
+def test_a_deadlocked_stop_in_a_grouped_capture_keeps_its_frames(open_server: Any) -> None:
+    hanger = BOOTH_SERIALS[0]
+    per_camera = camera_link_mb_s(FAKE_PROFILE)
+    server, _ = open_server(FakeBooth(serials=BOOTH_SERIALS[:2], hang_on_stop=(hanger,)),
+                            usb_controller_mb_s=1.5 * per_camera)
+
+    results = capture(server, BOOTH_SERIALS[:2])
+
+    assert all(isinstance(results[s], Recording) for s in BOOTH_SERIALS[:2]), "the burst was complete before stop()"
 
 
 # --------------------------------------------------------------------------------------------
 # Supervision: the real spawned camera process, with the fake SDK inside
 
 
-def test_live_backend_lists_maps_captures_and_reports_health() -> None:
+def test_live_backend_lists_maps_captures_and_reports_health(backends: Any) -> None:
     spec = FakeBooth(serials=(*BOOTH_SERIALS[1:], UNKNOWN_SERIAL))
-    backend = register_backend(live_backend(spec, capture=settings(group_size=2)))
-    try:
-        backend.open()
-        assert [d.serial for d in backend.list_devices()] == [*BOOTH_SERIALS[1:], UNKNOWN_SERIAL]
-        mapped = backend.device_map()
-        assert mapped.missing == (BOOTH_SERIALS[0],) and mapped.unknown == (UNKNOWN_SERIAL,)
+    backend = register_backend(backends(spec, booth=booth_of()))
+    backend.open()
+    assert [d.serial for d in backend.list_devices()] == [*BOOTH_SERIALS[1:], UNKNOWN_SERIAL]
+    mapped = backend.device_map()
+    assert mapped.missing == (BOOTH_SERIALS[0],) and mapped.unknown == (UNKNOWN_SERIAL,)
+    wait_for(lambda: all(backend.health()[s].state == CameraState.READY for s in BOOTH_SERIALS[1:]), "ready")
 
-        results = {r.serial: r for r in backend.capture(1, 2).results}
+    results = backend_capture(backend)
 
-        assert isinstance(results[BOOTH_SERIALS[0]].error, CameraUnavailableError)
-        assert all(results[s].recording is not None for s in BOOTH_SERIALS[1:])
-        health = backend.health()
-        assert health[BOOTH_SERIALS[1]].state == CameraState.READY
-        assert health[BOOTH_SERIALS[1]].temperature_c == FAKE_TEMPERATURE_C
-        assert health[BOOTH_SERIALS[1]].last_frame_time_s is not None
-        assert health[BOOTH_SERIALS[0]].state == CameraState.DISCONNECTED
-        assert "not in booth.toml" in health[UNKNOWN_SERIAL].detail
-    finally:
-        backend.close()
-        backend.close()
+    assert isinstance(results[BOOTH_SERIALS[0]], CameraUnavailableError)
+    assert all(isinstance(results[s], Recording) for s in BOOTH_SERIALS[1:])
+    health = backend.health()
+    assert health[BOOTH_SERIALS[1]].state == CameraState.READY
+    assert health[BOOTH_SERIALS[1]].temperature_c == FAKE_TEMPERATURE_C
+    assert health[BOOTH_SERIALS[1]].last_frame_time_s is not None
+    assert health[BOOTH_SERIALS[0]].state == CameraState.DISCONNECTED
+    assert "not in booth.toml" in health[UNKNOWN_SERIAL].detail
+    backend.close()
+    backend.close()
     assert not backend.supervisor.alive()
 
 
-def test_a_crash_in_start_costs_only_that_camera_and_the_process_is_restarted() -> None:
+def test_previews_while_the_page_is_open_start_and_stop_no_camera(backends: Any) -> None:
+    backend = backends(FakeBooth())
+    backend.open()
+    wait_for(lambda: all(backend.health()[s].state == CameraState.READY for s in BOOTH_SERIALS), "ready")
+
+    frames = [backend.latest_frame(serial) for _ in range(5) for serial in BOOTH_SERIALS]
+
+    assert all(frame is not None for frame in frames)
+    assert backend.latest_frame(UNKNOWN_SERIAL) is None
+    assert {(s.starts, s.stops, s.restarts) for s in backend.streams().values()} == {(1, 0, 0)}
+
+
+def test_a_crash_in_start_leaves_that_camera_out_and_the_others_stream(backends: Any) -> None:
     crasher = BOOTH_SERIALS[1]
-    backend = live_backend(FakeBooth(crash_on_start=(crasher,)))
-    try:
-        backend.open()
-        results = {r.serial: r for r in backend.capture(1, 2).results}
-    finally:
-        backend.close()
+    backend = backends(FakeBooth(crash_on_start=(crasher,)))
+    backend.open()
 
-    assert isinstance(results[crasher].error, CameraProcessError)
-    assert "crashed" in str(results[crasher].error)
-    assert all(results[s].recording is not None for s in BOOTH_SERIALS if s != crasher)
-    assert backend.supervisor.starts >= 2
+    health = wait_for(lambda: (h := backend.health()[crasher]).state == CameraState.FAILED and
+                      "crashed while starting" in h.detail and h, "the crashing camera left out")
+    wait_for(lambda: all(backend.health()[s].state == CameraState.READY for s in BOOTH_SERIALS if s != crasher),
+             "the other cameras ready")
+    results = backend_capture(backend)
+
+    assert "replug" in health.detail
+    assert isinstance(results[crasher], CameraProcessError) and "crashed while starting" in str(results[crasher])
+    assert all(isinstance(results[s], Recording) for s in BOOTH_SERIALS if s != crasher)
+    assert any(f"while starting camera {crasher}" in failure for failure in backend.supervisor.failures)
 
 
-def test_a_deadlocked_stop_keeps_the_frames_and_the_process_is_replaced() -> None:
-    hanger = BOOTH_SERIALS[0]
-    backend = live_backend(FakeBooth(hang_on_stop=(hanger,)))
-    try:
-        backend.open()
-        started = time.monotonic()
-        results = {r.serial: r for r in backend.capture(1, 2).results}
-        elapsed = time.monotonic() - started
-    finally:
-        backend.close()
+def test_the_camera_process_is_restarted_when_it_dies_and_its_cameras_stream_again(backends: Any) -> None:
+    backend = backends(FakeBooth())
+    backend.open()
+    supervisor = backend.supervisor
+    first = supervisor.pid
+    assert first is not None
+    os.kill(first, signal.SIGKILL)
 
-    assert all(results[s].recording is not None for s in BOOTH_SERIALS), "the burst was complete before stop()"
-    assert any("hung" in failure for failure in backend.supervisor.failures)
-    assert elapsed < 4 * QUICK_TIMING.message_timeout_s
+    wait_for(lambda: supervisor.alive() and supervisor.pid != first, "a new camera process")
+    wait_for(lambda: all(backend.health()[s].state == CameraState.READY for s in BOOTH_SERIALS), "streaming again")
+    assert all(isinstance(r, Recording) for r in backend_capture(backend).values())
 
 
 def test_the_watchdog_restarts_a_dead_camera_process() -> None:
     backend = live_backend(FakeBooth())
     try:
-        backend.open()
+        backend.list_devices()
         supervisor = backend.supervisor
         assert supervisor.check()
         first = supervisor.pid
         assert first is not None
         os.kill(first, signal.SIGKILL)
+        wait_for(lambda: not supervisor.alive(), "the process gone")
 
         assert not supervisor.check()
         assert supervisor.alive() and supervisor.pid != first
@@ -697,7 +776,7 @@ def test_the_watchdog_restarts_a_dead_camera_process() -> None:
         watchdog.start()
         try:
             os.kill(supervisor.pid, signal.SIGKILL)
-            assert restarted.wait(timeout=20), "the watchdog did not restart the process"
+            assert restarted.wait(timeout=DEADLINE_S), "the watchdog did not restart the process"
         finally:
             watchdog.stop()
         assert len(backend.list_devices()) == len(BOOTH_SERIALS)
@@ -705,46 +784,51 @@ def test_the_watchdog_restarts_a_dead_camera_process() -> None:
         backend.close()
 
 
-def test_unplug_replug_and_one_capped_reset_per_failure(tmp_path: Path) -> None:
-    usb, resets = tmp_path / "usb.json", tmp_path / "resets.log"
-    plug, stall = BOOTH_SERIALS[0], BOOTH_SERIALS[1]
-    clock = FakeClock()
-    settle = LiveTiming(
-        frame_timeout_s=0.5, start_timeout_s=1.0, stop_timeout_s=0.5, ipc_margin_s=0.5, replug_settle_s=3.0
-    )
-    spec = FakeBooth(usb_state=str(usb), reset_log=str(resets), faults=(Fault(stall, FaultKind.TIMEOUT),))
-    backend = live_backend(spec, timing=settle, clock=clock, capture=settings(group_size=4, max_resets_per_day=1))
+def test_a_power_state_failure_gets_one_capped_reset(backends: Any, tmp_path: Path) -> None:
+    resets = tmp_path / "resets.log"
+    stuck, fine = BOOTH_SERIALS[:2]
+    spec = FakeBooth(serials=(stuck, fine), power_state_failures=((stuck, 100),), reset_log=str(resets))
+    backend = backends(spec)
+    backend.open()
 
-    def capture() -> dict[str, Any]:
-        return {r.serial: r.error or r.recording for r in backend.capture(1, 2).results}
+    wait_for(lambda: backend.health()[stuck].state == CameraState.READY, "streaming after its hardware reset")
+    assert resets.read_text().split() == [stuck]
+    assert backend.resets.resets_today(stuck) == 1
 
-    try:
-        backend.open()
-        first = capture()
-        assert isinstance(first[stall], FrameTimeoutError) and "hardware reset issued" in str(first[stall])
-        assert isinstance(first[plug], Recording)
+    capped = backends(replace(spec, reset_log=str(tmp_path / "capped.log")),
+                      capture_settings=settings(max_resets_per_day=0))
+    capped.open()
+    health = wait_for(lambda: (h := capped.health()[stuck]).state == CameraState.FAILED and
+                      "used up" in h.action and h, "the cap named")
+    assert "replug" in health.action and "power state" in health.detail
+    assert not (tmp_path / "capped.log").exists()
 
-        usb.write_text(json.dumps({"unplugged": [plug]}))
-        second = capture()
-        assert isinstance(second[plug], CameraUnavailableError) and "not connected" in str(second[plug])
-        assert "hardware reset" not in str(second[stall]), "one reset per failure"
-        assert backend.health()[plug].state == CameraState.DISCONNECTED
 
-        usb.write_text(json.dumps({"incomplete": [plug]}))
-        assert "re-enumerating" in str(capture()[plug])
-        usb.write_text(json.dumps({}))
-        assert "reappeared" in str(capture()[plug])
-        clock.now += 3.0
-        assert isinstance(capture()[plug], Recording)
-    finally:
-        backend.close()
-    assert resets.read_text().split() == [stall]
+def test_unplug_and_replug_are_reported_and_a_replugged_camera_settles(backends: Any, tmp_path: Path) -> None:
+    usb = tmp_path / "usb.json"
+    plug = BOOTH_SERIALS[0]
+    timing = replace(QUICK_TIMING, replug_settle_s=1.0, incomplete_grace_s=DEADLINE_S)
+    backend = backends(FakeBooth(usb_state=str(usb)), timing=timing)
+    backend.open()
+    wait_for(lambda: all(backend.health()[s].state == CameraState.READY for s in BOOTH_SERIALS), "ready")
+
+    write_state(usb, unplugged=[plug])
+    wait_for(lambda: backend.health()[plug].state == CameraState.DISCONNECTED, "reported disconnected")
+    result = backend_capture(backend)[plug]
+    assert isinstance(result, CameraUnavailableError) and plug in str(result)
+    write_state(usb, incomplete=[plug])
+    wait_for(lambda: "re-enumerating" in backend.health()[plug].detail, "re-enumerating")
+    write_state(usb)
+    wait_for(lambda: backend.health()[plug].state == CameraState.READY, "used again once settled")
+    assert isinstance(backend_capture(backend)[plug], Recording)
 
 
 def test_capture_before_open_and_a_missing_sdk_are_errors() -> None:
     backend = live_backend(FakeBooth())
     with pytest.raises(CameraError, match="before open"):
         backend.capture(1, 2)
+    with pytest.raises(CameraError, match="before open"):
+        backend.latest_frame(BOOTH_SERIALS[0])
 
     broken = LiveBackend(booth_of(), settings(), rs_loader=no_sdk, timing=QUICK_TIMING)
     try:
@@ -767,3 +851,11 @@ def test_the_real_sdk_in_the_camera_process_reports_every_camera_missing_without
         assert all(h.state == CameraState.DISCONNECTED for h in backend.health().values())
     finally:
         backend.close()
+
+
+def test_exposure_metadata_settles_a_camera_before_the_warm_up_ends(open_server: Any) -> None:
+    server, _ = open_server(FakeBooth(serials=BOOTH_SERIALS[:1], exposure_metadata=True), warmup_frames=300)
+
+    wait_for(lambda: all_streaming(server, BOOTH_SERIALS[:1]), "settled on converged exposure")
+    assert streams(server)[BOOTH_SERIALS[0]].settle_frames < 300
+    assert streams(server)[BOOTH_SERIALS[0]].settle_frames > EXPOSURE_STEPS
