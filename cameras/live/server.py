@@ -226,7 +226,8 @@ class CameraServer:
 
     def _remember(self, enumeration: Enumeration, objects: dict[str, Any]) -> None:
         with self._lock:
-            if enumeration.unidentified != self._enumeration.unidentified or enumeration.error != self._enumeration.error:
+            before = self._enumeration
+            if (enumeration.unidentified, enumeration.error) != (before.unidentified, before.error):
                 for message in (enumeration.error, *enumeration.unidentified):
                     if message:
                         log.warning("listing the devices: a device failed (serial unknown): %s", message)
@@ -698,6 +699,7 @@ def serve(connection: Connection, rs_loader: Callable[[], Any], context_json: st
     root = logging.getLogger("cameras")
     root.addHandler(_PipeLogHandler(send))
     root.setLevel(logging.INFO)
+    root.propagate = False  # the API process logs them; a handler the spawn re-import configured must not
     def announce(serial: str) -> None:
         with contextlib.suppress(OSError, ValueError):
             send((0, START_NOTICE, serial))

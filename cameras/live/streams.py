@@ -497,10 +497,11 @@ class CameraStream:
             preset = getattr(self._rs.rs400_visual_preset, profile.visual_preset, None)
             if preset is None:
                 raise CameraConfigError(self.serial, f"unknown visual preset {profile.visual_preset!r}")
-            _set(sensor, option.visual_preset, float(int(preset)))
-        _set(sensor, option.depth_units, profile.depth_units_m)
-        _set(sensor, option.emitter_enabled, 1.0 if profile.emitter else 0.0)
-        if not _set(sensor, option.inter_cam_sync_mode, SYNC_MODE_VALUES[self.role]) and self.role != SyncRole.DEFAULT:
+            _set(sensor, option.visual_preset, float(int(preset)), self.serial)
+        _set(sensor, option.depth_units, profile.depth_units_m, self.serial)
+        _set(sensor, option.emitter_enabled, 1.0 if profile.emitter else 0.0, self.serial)
+        synced = _set(sensor, option.inter_cam_sync_mode, SYNC_MODE_VALUES[self.role], self.serial)
+        if not synced and self.role != SyncRole.DEFAULT:
             raise CameraConfigError(self.serial, "hardware sync requested, but the camera has no inter_cam_sync_mode")
         return sensor
 
@@ -604,9 +605,17 @@ class CameraStream:
                     self._state = StreamState.IDLE
 
 
-def _set(sensor: Any, option: Any, value: float) -> bool:
+def _set(sensor: Any, option: Any, value: float, serial: str = "") -> bool:
+    """Set ``option`` where the sensor has it; False where it has not. A read-only option (a DDS
+    device's depth units) is left as the device has it: the recording keeps the device's own value."""
     if not sensor.supports(option):
         return False
+    read_only = getattr(sensor, "is_option_read_only", None)
+    if read_only is not None and read_only(option):
+        kept = sensor.get_option(option)
+        if kept != value:
+            log.info("camera %s: %s is read-only: kept at %s (not %s)", serial, option, kept, value)
+        return True
     sensor.set_option(option, value)
     return True
 

@@ -79,7 +79,8 @@ class FakeBooth:
     ignores its timeout (a lost DDS device) until the camera is back; ``wedged_wait``: once
     unplugged, the wait never returns, even after the camera is back (until the state file says
     ``"release": true``, so a test can end the thread); ``exposure_metadata``:
-    frames report an actual exposure that converges over :data:`EXPOSURE_STEPS` frames.
+    frames report an actual exposure that converges over :data:`EXPOSURE_STEPS` frames;
+    ``read_only_options``: options every sensor reports read-only (a DDS device's depth units).
     """
 
     serials: tuple[str, ...] = BOOTH_SERIALS
@@ -99,6 +100,7 @@ class FakeBooth:
     blocking_wait: tuple[str, ...] = ()
     wedged_wait: tuple[str, ...] = ()
     exposure_metadata: bool = False
+    read_only_options: tuple[str, ...] = ()
 
 
 def fake_images(serial: str) -> tuple[np.ndarray, np.ndarray]:
@@ -201,13 +203,22 @@ class FakeSensor:
     def supports(self, option: Token) -> bool:
         return option in vars(self.rs.option).values()
 
+    def is_option_read_only(self, option: Token) -> bool:
+        return option.rsplit(".", 1)[-1] in self.rs.spec.read_only_options
+
     def set_option(self, option: Token, value: float) -> None:
-        self.rs.options_set.append((self.serial, option.rsplit(".", 1)[-1], value))
+        name = option.rsplit(".", 1)[-1]
+        if name in self.rs.spec.read_only_options:
+            raise RuntimeError(f"option is read-only: {name}")
+        self.rs.options_set.append((self.serial, name, value))
 
     def get_option(self, option: Token) -> float:
-        if self.serial in self.rs.spec.temperature_errors:
-            raise RuntimeError("hwmon command 0x7a( 0 0 0 0 ) failed (response -7= HW not ready)")
-        return FAKE_TEMPERATURE_C
+        name = option.rsplit(".", 1)[-1]
+        if name.endswith("temperature"):
+            if self.serial in self.rs.spec.temperature_errors:
+                raise RuntimeError("hwmon command 0x7a( 0 0 0 0 ) failed (response -7= HW not ready)")
+            return FAKE_TEMPERATURE_C
+        return FAKE_DEPTH_SCALE if name == "depth_units" else 0.0
 
     def as_depth_sensor(self) -> FakeSensor:
         return self
@@ -236,7 +247,8 @@ class FakeDevice:
             "firmware_version": "05.16.00.01",
             "product_id": "0AD3",
             "usb_type_descriptor": dict(self.rs.spec.usb_types).get(self.serial, "3.2"),
-            "physical_port": dict(self.rs.spec.ports).get(self.serial, USB_PORT.format(index=index + 1, node=2 * index)),
+            "physical_port": dict(self.rs.spec.ports).get(self.serial,
+                                                          USB_PORT.format(index=index + 1, node=2 * index)),
             "connection_type": "USB",
         }
         return values[name]
