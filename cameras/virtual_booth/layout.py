@@ -13,6 +13,7 @@ from dataclasses import dataclass
 from enum import IntEnum
 from functools import lru_cache
 
+import cv2
 import numpy as np
 from scipy.spatial.transform import Rotation
 
@@ -53,10 +54,63 @@ TOWEL_HALF_M = np.array([0.006, 0.17, 0.18])  # a green towel hung on a short wa
 TOWEL_GAP_M = 0.002  # between towel and wall
 TOWEL_SHIFT_M = 0.05  # random shift along the wall: further out, it is behind the cube for some views
 TOWEL_HEIGHT_M = (0.9, 1.4)  # centre height
+# Lights that make highlights: the ceiling lamp and an LED strip down the inner face of every
+# pillar, sampled as points (the diffuse shading's ambient and fill stand in for their spread light).
+CEILING_LAMP_M = np.array([0.0, 0.0, 2.35])
+CEILING_LAMP_INTENSITY = 0.5
+STRIP_HEIGHTS_M = (0.3, 2.1)
+STRIP_POINTS = 13
+STRIP_INTENSITY = 0.3  # each strip in all, relative to the ceiling lamp's 0.5
+STRIP_INSET_M = 0.05  # in front of the pillar's centre, towards the booth axis
+# The cube's paint: matte, with shiny spots (a fixed map per face); elsewhere a tenth as glossy.
+GLOSS_SEED = 2025
+GLOSS_GRID = 64  # cells across a face
+GLOSS_SPOT_CELLS = 3.0  # blur of the spot field (cells): spots of a few centimetres
+MATTE_GLOSS = 0.1
+# Planckian locus (Kim et al. 2002, cubic fits of CIE 1931 xy, 1667-25000 K) and CIE XYZ -> linear sRGB
+PLANCK_RANGE_K = (1667.0, 25000.0)
+XYZ_TO_LINEAR_SRGB = np.array([[3.2406, -1.5372, -0.4986], [-0.9689, 1.8758, 0.0415], [0.0557, -0.2040, 1.0570]])
+MIRED = 1e6  # mired = 1e6 / kelvin
+# Scene variations
+SIDES = {"+x": (0, 1.0), "-x": (0, -1.0), "+y": (1, 1.0), "-y": (1, -1.0)}  # wall -> (axis, sign)
+STAND_HEIGHT_M = 2.0  # a light or microphone stand
+DESK_HALF_M = np.array([0.35, 0.7, 0.375])  # a desk beyond an open side: 0.7 x 1.4 x 0.75 m
+SHELF_HALF_M = np.array([0.2, 0.5, 0.9])  # a shelf against the room's far wall
+FURNITURE_GAP_M = 0.02
+FURNITURE_SPREAD = 0.8  # furniture stands within this share of the booth's width from its axis
+PERSON_WALL_CLEARANCE_M = 0.25  # a person's centre stays this far inside the walls
+PERSON_TORSO_HALF_M = np.array([0.11, 0.19, 0.3])  # facing +x in its own frame: depth, width, height
+PERSON_TORSO_CENTRE_M = 1.15
 # The cube's marker: thin black curvy lines, the same physical cube in every scenario.
 MARKER_SEED = 2024
 MARKER_LINES_PER_FACE = 3
 MARKER_LINE_HALF_WIDTH_M = 0.0025
+
+
+@dataclass(frozen=True, slots=True)
+class CameraModelSpec:
+    """What a RealSense model fixes for the virtual booth: name, serial prefix, stereo baseline (m)."""
+
+    name: str
+    serial_prefix: str
+    stereo_baseline_m: float
+
+
+CAMERA_MODELS = {
+    "D415": CameraModelSpec(DEVICE_NAME, SERIAL_PREFIX, 0.055),
+    "D435": CameraModelSpec("Intel RealSense D435", "72861207", 0.050),  # prefix as the real D435 fixture's
+}
+# Each depth-error shape draws from its own random stream per camera (seed, stream, row, col), so
+# switching one on changes neither the booth's other draws nor the other shapes' draws.
+DEPTH_ERROR_STREAM = 15
+DISPARITY_STREAM, TILT_STREAM, RIPPLE_STREAM, BOWL_STREAM, PATTERN_STREAM = range(5)
+COLOR_STREAM = 16  # the colour effects' per-camera draws, likewise apart
+SCENE_STREAM = 17  # and the scene variations' (people, stands, curtains, furniture)
+PERSON_STREAM, STATIC_STREAM = range(2)
+DISPARITY_MIN_SHARE = 0.5  # a disparity offset's magnitude is drawn in [share, 1] x its amplitude
+# autocorrelation of white noise blurred with a Gaussian of std s is a Gaussian of std s sqrt(2),
+# whose full width at half maximum is 2 sqrt(2 ln 2) sqrt(2) s
+PATTERN_FWHM_PER_SIGMA = 2 * np.sqrt(2 * np.log(2)) * np.sqrt(2)
 
 
 class Material(IntEnum):
@@ -71,6 +125,20 @@ class Material(IntEnum):
     CUBE = 6
     DISTRACTOR = 7
     OCCLUDER = 8
+    CURTAIN = 9
+    CLOTHES = 10
+    SKIN = 11
+    FURNITURE = 12
+
+
+PERSON_LIMBS = (  # (lateral offset m, radius m, bottom m, top m, material): legs, arms, neck and head
+    (-0.1, 0.075, 0.0, 0.86, Material.CLOTHES),
+    (0.1, 0.075, 0.0, 0.86, Material.CLOTHES),
+    (-0.245, 0.045, 0.8, 1.43, Material.CLOTHES),
+    (0.245, 0.045, 0.8, 1.43, Material.CLOTHES),
+    (0.0, 0.05, 1.45, 1.52, Material.SKIN),
+    (0.0, 0.095, 1.52, 1.74, Material.SKIN),
+)
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -110,7 +178,142 @@ class Cylinder:
         return low + (CORNER_SIGNS + 1) / 2 * (high - low)
 
 
-Primitive = Box | Cylinder
+@dataclass(frozen=True, slots=True, eq=False)
+class Curtain:
+    """A hanging curtain with vertical folds: in its own frame (``world_from_curtain`` (4, 4):
+    x across the curtain towards the booth, y along it, z up, origin at its mid-line on the floor)
+    the cloth is ``x = fold_amplitude_m sin(2 pi y / fold_width_m + phase_rad)`` for |y| up to
+    ``half_width_m`` and z from 0 to ``height_m``. Metres, radians."""
+
+    world_from_curtain: np.ndarray
+    half_width_m: float
+    height_m: float
+    fold_amplitude_m: float
+    fold_width_m: float
+    phase_rad: float
+    material: Material = Material.CURTAIN
+
+    def corners_world(self) -> np.ndarray:
+        """Corners (8, 3) of the box the cloth fills, world frame, metres."""
+        half = np.array([self.fold_amplitude_m, self.half_width_m, self.height_m / 2])
+        return apply_transform(self.world_from_curtain, CORNER_SIGNS * half + [0.0, 0.0, self.height_m / 2])
+
+    def offset_m(self, along_m: np.ndarray) -> np.ndarray:
+        """The cloth's x (towards the booth) at positions ``along_m`` along it, curtain frame."""
+        return self.fold_amplitude_m * np.sin(2 * np.pi / self.fold_width_m * along_m + self.phase_rad)
+
+
+Primitive = Box | Cylinder | Curtain
+
+
+@dataclass(frozen=True, slots=True)
+class CameraDepthError:
+    """One camera's draw of the depth-error shapes of ``scenario.DepthError`` (all zero: none).
+
+    Pixel coordinates (u, v) are depth-image columns and rows. The fields, each zero-mean over the
+    image, add up to a relative error ``e(u, v)``; recorded depth is
+    ``bias x (1 + smooth + e) x f B / (f B / z + disparity_offset_px)``:
+
+    - tilt: ``tilt_per_px . ((u, v) - image centre)``;
+    - ripple: ``ripple_amplitude x (sin(k . (u, v) + phase) - ripple_mean)``, k in rad/px;
+    - bowl: ``bowl_per_px2 x (|(u, v) - bowl_centre_px|^2 - bowl_mean_px2)``;
+    - pattern: ``pattern_rms x`` the unit-RMS ``fixed_pattern(pattern_seed, pattern_blob_px, W, H)``.
+    """
+
+    disparity_offset_px: float = 0.0
+    focal_baseline_px_m: float = 1.0  # f B: disparity (px) x depth (m)
+    tilt_per_px: tuple[float, float] = (0.0, 0.0)
+    image_centre_px: tuple[float, float] = (0.0, 0.0)
+    ripple_amplitude: float = 0.0
+    ripple_wavevector_rad_per_px: tuple[float, float] = (0.0, 0.0)
+    ripple_phase_rad: float = 0.0
+    ripple_mean: float = 0.0
+    bowl_per_px2: float = 0.0
+    bowl_centre_px: tuple[float, float] = (0.0, 0.0)
+    bowl_mean_px2: float = 0.0
+    pattern_rms: float = 0.0
+    pattern_blob_px: float = 0.0
+    pattern_seed: int = 0
+    image_size_px: tuple[int, int] = (0, 0)  # (W, H) the pattern is defined on
+
+    @property
+    def has_field(self) -> bool:
+        """Whether any field (tilt, ripple, bowl, pattern) is on."""
+        return any((any(self.tilt_per_px), self.ripple_amplitude, self.bowl_per_px2, self.pattern_rms))
+
+    def field(self, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """Relative error e (broadcast shape of u, v) of the fields at pixel coordinates.
+
+        The pattern is defined at pixel centres and interpolated bilinearly in between."""
+        u, v = np.asarray(u, dtype=np.float64), np.asarray(v, dtype=np.float64)
+        total = np.zeros(np.broadcast_shapes(u.shape, v.shape))
+        du, dv = u - self.image_centre_px[0], v - self.image_centre_px[1]
+        if any(self.tilt_per_px):
+            total = total + self.tilt_per_px[0] * du + self.tilt_per_px[1] * dv
+        if self.ripple_amplitude:
+            k_u, k_v = self.ripple_wavevector_rad_per_px
+            wave = np.sin(k_u * u + k_v * v + self.ripple_phase_rad)
+            total = total + self.ripple_amplitude * (wave - self.ripple_mean)
+        if self.bowl_per_px2:
+            squared = (u - self.bowl_centre_px[0]) ** 2 + (v - self.bowl_centre_px[1]) ** 2
+            total = total + self.bowl_per_px2 * (squared - self.bowl_mean_px2)
+        if self.pattern_rms:
+            pattern = fixed_pattern(self.pattern_seed, self.pattern_blob_px, *self.image_size_px)
+            total = total + self.pattern_rms * _bilinear(pattern, *np.broadcast_arrays(u, v))
+        return total
+
+    def disparity_shifted_m(self, depth_m: np.ndarray) -> np.ndarray:
+        """Depth (same shape, same dtype) after the disparity offset: ``z / (1 + d z / (f B))``."""
+        if not self.disparity_offset_px:
+            return depth_m
+        ratio = self.disparity_offset_px / self.focal_baseline_px_m
+        return depth_m / (1 + ratio * depth_m)
+
+    def to_dict(self) -> dict[str, object]:
+        """Plain-JSON description (ground truth)."""
+        return {
+            "disparity_offset_px": self.disparity_offset_px,
+            "focal_baseline_px_m": self.focal_baseline_px_m,
+            "tilt_per_px": list(self.tilt_per_px),
+            "image_centre_px": list(self.image_centre_px),
+            "ripple_amplitude": self.ripple_amplitude,
+            "ripple_wavevector_rad_per_px": list(self.ripple_wavevector_rad_per_px),
+            "ripple_phase_rad": self.ripple_phase_rad,
+            "ripple_mean": self.ripple_mean,
+            "bowl_per_px2": self.bowl_per_px2,
+            "bowl_centre_px": list(self.bowl_centre_px),
+            "bowl_mean_px2": self.bowl_mean_px2,
+            "pattern_rms": self.pattern_rms,
+            "pattern_blob_px": self.pattern_blob_px,
+            "pattern_seed": self.pattern_seed,
+            "image_size_px": list(self.image_size_px),
+        }
+
+
+@lru_cache(maxsize=32)
+def fixed_pattern(seed: int, blob_px: float, width: int, height: int) -> np.ndarray:
+    """A camera's fixed depth pattern (H, W) float64, zero mean and unit RMS over the image:
+    white noise blurred so its autocorrelation is ``blob_px`` wide at half maximum. Read-only."""
+    noise = np.random.default_rng(seed).standard_normal((height, width))
+    sigma = blob_px / PATTERN_FWHM_PER_SIGMA
+    pattern = cv2.GaussianBlur(noise, (0, 0), sigmaX=sigma, sigmaY=sigma, borderType=cv2.BORDER_REFLECT)
+    pattern -= pattern.mean()
+    pattern /= np.sqrt(np.mean(pattern**2))
+    pattern.setflags(write=False)
+    return pattern
+
+
+def _bilinear(image: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Bilinear samples of image (H, W) at pixel coordinates u (columns), v (rows), clamped to it."""
+    height, width = image.shape
+    u = np.clip(u, 0, width - 1)
+    v = np.clip(v, 0, height - 1)
+    u0 = np.minimum(np.floor(u).astype(np.intp), width - 2)
+    v0 = np.minimum(np.floor(v).astype(np.intp), height - 2)
+    fu, fv = u - u0, v - v0
+    top = image[v0, u0] * (1 - fu) + image[v0, u0 + 1] * fu
+    bottom = image[v0 + 1, u0] * (1 - fu) + image[v0 + 1, u0 + 1] * fu
+    return top * (1 - fv) + bottom * fv
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -118,9 +321,13 @@ class VirtualCamera:
     """One virtual D415 with its true pose, calibration and faults.
 
     ``world_from_depth`` (4, 4) is the true pose; ``color_from_depth`` (4, 4) maps depth-frame to
-    colour-frame points. Recorded depth = true depth x ``depth_scale_bias`` x (1 + smooth error),
-    the smooth error being ``sum c[i][j] cos(i pi u/(W-1)) cos(j pi v/(H-1))`` over depth pixels
-    (u, v) with ``smooth_error_coeffs`` c (zero mean over the image). ``color_gain`` multiplies R, G, B.
+    colour-frame points. Recorded depth = true depth x ``depth_scale_bias`` x (1 + smooth error
+    + the fields of ``depth_error``), after ``depth_error``'s disparity offset; the smooth error is
+    ``sum c[i][j] cos(i pi u/(W-1)) cos(j pi v/(H-1))`` over depth pixels (u, v) with
+    ``smooth_error_coeffs`` c (zero mean over the image). ``color_gain`` multiplies R, G, B.
+    ``stereo_baseline_m``: the distance between the two imagers (the left one is the depth origin).
+    ``white_balance_mired``: how far (mired) its auto white balance misjudged the booth light, and
+    ``white_balance_gain`` the per-channel gains (G = 1) that results in (on top of ``color_gain``).
     """
 
     serial: str
@@ -134,6 +341,10 @@ class VirtualCamera:
     depth_scale_bias: float
     smooth_error_coeffs: tuple[tuple[float, ...], ...]
     color_gain: tuple[float, float, float]
+    stereo_baseline_m: float = CAMERA_MODELS["D415"].stereo_baseline_m
+    depth_error: CameraDepthError = CameraDepthError()
+    white_balance_mired: float = 0.0
+    white_balance_gain: tuple[float, float, float] = (1.0, 1.0, 1.0)
 
     @property
     def world_from_color(self) -> np.ndarray:
@@ -146,6 +357,20 @@ class VirtualCamera:
         u = pixels[:, 0] / (self.depth_intrinsics.width - 1)
         v = pixels[:, 1] / (self.depth_intrinsics.height - 1)
         return smooth_error_field(self.smooth_error_coeffs, u, v)
+
+    def depth_error_factor(self, pixels: np.ndarray) -> np.ndarray:
+        """Recorded / disparity-shifted depth (N,) at depth pixels (N, 2) (column, row): the scale
+        bias times (1 + smooth error + the other fields)."""
+        pixels = np.asarray(pixels, dtype=np.float64).reshape(-1, 2)
+        return self.depth_scale_bias * (
+            1 + self.smooth_error(pixels) + self.depth_error.field(pixels[:, 0], pixels[:, 1])
+        )
+
+    def recorded_depth_m(self, true_depth_m: np.ndarray, pixels: np.ndarray) -> np.ndarray:
+        """The depth (N,) metres this camera records, without noise, for true z-depths (N,) at
+        depth pixels (N, 2): every fixed fault (disparity offset, scale bias, fields) applied."""
+        true_depth_m = np.asarray(true_depth_m, dtype=np.float64)
+        return self.depth_error.disparity_shifted_m(true_depth_m) * self.depth_error_factor(pixels)
 
 
 def smooth_error_field(coeffs: tuple[tuple[float, ...], ...], u: np.ndarray, v: np.ndarray) -> np.ndarray:
@@ -167,8 +392,9 @@ def smooth_error_field(coeffs: tuple[tuple[float, ...], ...], u: np.ndarray, v: 
 @dataclass(frozen=True, slots=True, eq=False)
 class CubePosition:
     """One placement of the cube: ``name`` ``h<NN>-c<K>``, centre height above the floor in
-    metres, ``world_from_cube`` (4, 4) (cube frame of ``calibration.observation``, +z up), and the
-    serials of cameras that did not record it."""
+    metres, ``world_from_cube`` (4, 4) (cube frame of ``calibration.observation``, +z up), the
+    serials of cameras that did not record it, and where a person stands beside the cube, if one
+    does: ``person_pose`` (x m, y m, yaw rad) on the floor, facing the cube."""
 
     name: str
     height_index: int
@@ -176,6 +402,7 @@ class CubePosition:
     height_m: float
     world_from_cube: np.ndarray
     missing_serials: frozenset[str]
+    person_pose: tuple[float, float, float] | None = None
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -229,7 +456,8 @@ class VirtualBooth:
 
     def scene(self, position_name: str) -> tuple[Primitive, ...]:
         """Every primitive in the booth with the cube and its tripod at this position."""
-        return self.static_scene + cube_and_tripod(self.scenario, self.position(position_name))
+        position = self.position(position_name)
+        return self.static_scene + cube_and_tripod(self.scenario, position) + person(position)
 
     def reference_from_camera(self, serial: str) -> np.ndarray:
         """True ``T_reference_from_camera`` (4, 4) of one camera."""
@@ -276,6 +504,27 @@ class VirtualBooth:
                 "model": "sum c[i][j] cos(i pi u/(W-1)) cos(j pi v/(H-1)), relative, depth pixels",
                 "coeffs": {c.serial: [list(r) for r in c.smooth_error_coeffs] for c in self.cameras},
             },
+            "depth_error": {
+                "model": "recorded z = bias (1 + smooth + e(u, v)) f B / (f B / z + d); "
+                "see cameras.virtual_booth.layout.CameraDepthError",
+                "stereo_baseline_m": {c.serial: c.stereo_baseline_m for c in self.cameras},
+                "cameras": {c.serial: c.depth_error.to_dict() for c in self.cameras},
+            },
+            "color": {
+                c.serial: {
+                    "gain": list(c.color_gain),
+                    "white_balance_mired": c.white_balance_mired,
+                    "white_balance_gain": list(c.white_balance_gain),
+                }
+                for c in self.cameras
+            },
+            "scene": {
+                "orientation": self.scenario.orientation,
+                "curtain_sides": list(self.scenario.walls.curtain_sides),
+                "open_sides": list(self.scenario.walls.open_sides),
+                "flat_planes": "floor, ceiling and the walls of sides neither curtained nor open",
+                "person_pose": {p.name: list(p.person_pose) for p in self.positions if p.person_pose is not None},
+            },
             "missing": {p.name: sorted(p.missing_serials) for p in self.positions if p.missing_serials},
             "three_face_views": {
                 p.name: [s for s in serials if self.sees_three_faces(s, p.name)] for p in self.positions
@@ -300,12 +549,14 @@ def build_booth(scenario: Scenario, seed: int) -> VirtualBooth:
     cube positions and clutter. The same seed always gives the same booth."""
     rng = np.random.default_rng(seed)
     cameras = tuple(
-        _build_camera(scenario, row, col, rng)
+        _build_camera(scenario, seed, row, col, rng)
         for row in range(1, scenario.rows + 1)
         for col in range(1, scenario.cameras_per_row + 1)
     )
     positions = _build_positions(scenario, [c.serial for c in cameras], rng)
+    positions = _place_people(scenario, positions, np.random.default_rng([seed, SCENE_STREAM, PERSON_STREAM]))
     static = _enclosure(scenario) + _pillars(scenario) + _housings(cameras) + _clutter(scenario, rng)
+    static += _scene_variations(scenario, np.random.default_rng([seed, SCENE_STREAM, STATIC_STREAM]))
     return VirtualBooth(scenario=scenario, seed=seed, cameras=cameras, positions=positions, static_scene=static)
 
 
@@ -315,8 +566,9 @@ def pillar_xy(scenario: Scenario, col: int) -> np.ndarray:
     return np.array(signs, dtype=np.float64) * np.asarray(scenario.booth_size_m) / 2
 
 
-def _build_camera(scenario: Scenario, row: int, col: int, rng: np.random.Generator) -> VirtualCamera:
-    serial = f"{SERIAL_PREFIX}{row:02d}{col:02d}"
+def _build_camera(scenario: Scenario, seed: int, row: int, col: int, rng: np.random.Generator) -> VirtualCamera:
+    model = CAMERA_MODELS[scenario.camera_model]
+    serial = f"{model.serial_prefix}{row:02d}{col:02d}"
     world_from_depth = _camera_pose(scenario, row, col, rng)
     depth = scenario.depth
     depth_intrinsics = _intrinsics(depth.width, depth.height, depth.hfov_deg, Distortion.NONE, (0.0,) * 5, rng)
@@ -327,7 +579,7 @@ def _build_camera(scenario: Scenario, row: int, col: int, rng: np.random.Generat
         serial=serial,
         row=row,
         col=col,
-        device=DeviceInfo(serial=serial, name=DEVICE_NAME),
+        device=DeviceInfo(serial=serial, name=model.name),
         world_from_depth=world_from_depth,
         depth_intrinsics=depth_intrinsics,
         color_intrinsics=color_intrinsics,
@@ -335,7 +587,132 @@ def _build_camera(scenario: Scenario, row: int, col: int, rng: np.random.Generat
         depth_scale_bias=float(1 + rng.uniform(-1, 1) * noise.depth_scale_bias_max),
         smooth_error_coeffs=_smooth_error_coeffs(noise.smooth_error_rms, rng),
         color_gain=_color_gain(noise.color_gain_max, rng),
+        stereo_baseline_m=model.stereo_baseline_m,
+        depth_error=_draw_depth_error(scenario, depth_intrinsics, model.stereo_baseline_m, (seed, row, col)),
+        **_draw_white_balance(scenario, np.random.default_rng([seed, COLOR_STREAM, row, col])),
     )
+
+
+def _draw_white_balance(scenario: Scenario, rng: np.random.Generator) -> dict[str, object]:
+    effects = scenario.color_effects
+    if not effects.white_balance_mired:
+        return {}
+    error_mired = float(rng.uniform(-1, 1) * effects.white_balance_mired)
+    assumed_k = MIRED / (MIRED / effects.light_cct_k + error_mired)
+    gain = white_balance_gain(effects.light_cct_k, assumed_k)
+    return {"white_balance_mired": error_mired, "white_balance_gain": gain}
+
+
+def planckian_rgb(cct_k: float) -> np.ndarray:
+    """Linear sRGB (3,) of a black body at ``cct_k`` kelvin, green = 1 (Kim et al.'s locus fit)."""
+    t = float(np.clip(cct_k, *PLANCK_RANGE_K))
+    if t <= 4000:
+        x = -0.2661239e9 / t**3 - 0.2343589e6 / t**2 + 0.8776956e3 / t + 0.179910
+    else:
+        x = -3.0258469e9 / t**3 + 2.1070379e6 / t**2 + 0.2226347e3 / t + 0.240390
+    if t <= 2222:
+        y = -1.1063814 * x**3 - 1.34811020 * x**2 + 2.18555832 * x - 0.20219683
+    elif t <= 4000:
+        y = -0.9549476 * x**3 - 1.37418593 * x**2 + 2.09137015 * x - 0.16748867
+    else:
+        y = 3.0817580 * x**3 - 5.87338670 * x**2 + 3.75112997 * x - 0.37001483
+    rgb = XYZ_TO_LINEAR_SRGB @ np.array([x / y, 1.0, (1 - x - y) / y])
+    return rgb / rgb[1]
+
+
+def white_balance_gain(light_k: float, assumed_k: float) -> tuple[float, float, float]:
+    """Per-channel gains (G = 1) of a camera that balanced for ``assumed_k`` under ``light_k``:
+    grey comes out with the light's colour divided by the assumed one's."""
+    gain = planckian_rgb(light_k) / planckian_rgb(assumed_k)
+    return (float(gain[0]), 1.0, float(gain[2]))
+
+
+def highlight_lights(scenario: Scenario) -> tuple[np.ndarray, np.ndarray]:
+    """Point lights that make highlights: positions (L, 3) world metres and intensities (L,)."""
+    positions, intensities = [CEILING_LAMP_M], [CEILING_LAMP_INTENSITY]
+    for col in range(1, scenario.cameras_per_row + 1):
+        pillar = pillar_xy(scenario, col)
+        foot = pillar - pillar / np.linalg.norm(pillar) * STRIP_INSET_M
+        for height in np.linspace(*STRIP_HEIGHTS_M, STRIP_POINTS):
+            positions.append(np.append(foot, height))
+            intensities.append(STRIP_INTENSITY / STRIP_POINTS)
+    return np.array(positions), np.array(intensities)
+
+
+@lru_cache(maxsize=4)
+def gloss_map(spot_fraction: float) -> np.ndarray:
+    """The cube paint's gloss (6 faces, GLOSS_GRID, GLOSS_GRID) in [MATTE_GLOSS, 1]: shiny spots
+    covering ``spot_fraction`` of each face, the same physical cube in every scenario. Cell (i, j)
+    covers the face's first and second tangent coordinates (``FACE_TANGENT_AXES`` order) from -e/2."""
+    rng = np.random.default_rng(GLOSS_SEED)
+    faces = []
+    for _ in range(len(FACE_NORMALS_CUBE)):
+        field = cv2.GaussianBlur(rng.standard_normal((GLOSS_GRID, GLOSS_GRID)), (0, 0), GLOSS_SPOT_CELLS)
+        shiny_cells = round(spot_fraction * field.size)
+        shiny = np.zeros(field.size, dtype=bool)
+        shiny[np.argsort(field, axis=None)[field.size - shiny_cells:]] = True
+        faces.append(np.where(shiny.reshape(field.shape), 1.0, MATTE_GLOSS))
+    gloss = np.stack(faces)
+    gloss.setflags(write=False)
+    return gloss
+
+
+def _draw_depth_error(
+    scenario: Scenario, intrinsics: Intrinsics, baseline_m: float, key: tuple[int, int, int]
+) -> CameraDepthError:
+    """One camera's draw of the scenario's depth-error shapes, each from its own random stream."""
+    shapes = scenario.depth_error
+    seed, row, col = key
+
+    def stream(index: int) -> np.random.Generator:
+        return np.random.default_rng([seed, DEPTH_ERROR_STREAM, index, row, col])
+
+    width, height = intrinsics.width, intrinsics.height
+    u, v = np.meshgrid(np.arange(width, dtype=np.float64), np.arange(height, dtype=np.float64))
+    centre = ((width - 1) / 2, (height - 1) / 2)
+    values: dict[str, object] = {
+        "focal_baseline_px_m": intrinsics.fx * baseline_m,
+        "image_centre_px": centre,
+        "image_size_px": (width, height),
+    }
+    if shapes.disparity_offset_px:
+        draw = stream(DISPARITY_STREAM)
+        magnitude = shapes.disparity_offset_px * draw.uniform(DISPARITY_MIN_SHARE, 1.0)
+        values["disparity_offset_px"] = float(magnitude * draw.choice([-1.0, 1.0]))
+    if shapes.tilt_rms:
+        angle = stream(TILT_STREAM).uniform(0, 2 * np.pi)
+        along = (u - centre[0]) * np.cos(angle) + (v - centre[1]) * np.sin(angle)
+        gain = shapes.tilt_rms / np.sqrt(np.mean(along**2))
+        values["tilt_per_px"] = (float(gain * np.cos(angle)), float(gain * np.sin(angle)))
+    if shapes.ripple_rms:
+        draw = stream(RIPPLE_STREAM)
+        angle, cycles = draw.uniform(0, 2 * np.pi), draw.uniform(*shapes.ripple_cycles)
+        phase = draw.uniform(0, 2 * np.pi)
+        extent_px = width * abs(np.cos(angle)) + height * abs(np.sin(angle))  # the image's extent along the ripple
+        wavenumber = 2 * np.pi * cycles / extent_px
+        wave = np.sin(wavenumber * (np.cos(angle) * u + np.sin(angle) * v) + phase)
+        values["ripple_wavevector_rad_per_px"] = (float(wavenumber * np.cos(angle)), float(wavenumber * np.sin(angle)))
+        values["ripple_phase_rad"] = float(phase)
+        values["ripple_mean"] = float(wave.mean())
+        values["ripple_amplitude"] = float(shapes.ripple_rms / wave.std())
+    if shapes.bowl_rms:
+        draw = stream(BOWL_STREAM)
+        offset = shapes.bowl_centre_offset * width * np.sqrt(draw.uniform()) * np.array(_unit_circle(draw))
+        bowl_centre = (float(intrinsics.ppx + offset[0]), float(intrinsics.ppy + offset[1]))
+        squared = (u - bowl_centre[0]) ** 2 + (v - bowl_centre[1]) ** 2
+        values["bowl_centre_px"] = bowl_centre
+        values["bowl_mean_px2"] = float(squared.mean())
+        values["bowl_per_px2"] = float(draw.choice([-1.0, 1.0]) * shapes.bowl_rms / squared.std())
+    if shapes.pattern_rms:
+        values["pattern_rms"] = shapes.pattern_rms
+        values["pattern_blob_px"] = shapes.pattern_blob_px
+        values["pattern_seed"] = int(stream(PATTERN_STREAM).integers(0, 2**31))
+    return CameraDepthError(**values)  # type: ignore[arg-type]
+
+
+def _unit_circle(rng: np.random.Generator) -> tuple[float, float]:
+    angle = rng.uniform(0, 2 * np.pi)
+    return float(np.cos(angle)), float(np.sin(angle))
 
 
 def _color_gain(gain_max: float, rng: np.random.Generator) -> tuple[float, float, float]:
@@ -352,8 +729,11 @@ def _camera_pose(scenario: Scenario, row: int, col: int, rng: np.random.Generato
     target = np.array([0.0, 0.0, _aim_height(scenario, height_m, float(np.linalg.norm(position[:2])))])
     forward = (target - position) / np.linalg.norm(target - position)
     down = -WORLD_UP + forward * forward[2]  # world down, made orthogonal to the optical axis
-    x_axis = down / np.linalg.norm(down)  # portrait: image columns run down the world
-    nominal = np.column_stack([x_axis, np.cross(forward, x_axis), forward])
+    down /= np.linalg.norm(down)
+    if scenario.orientation == "portrait":  # image columns run down the world
+        nominal = np.column_stack([down, np.cross(forward, down), forward])
+    else:  # landscape: image rows run down the world
+        nominal = np.column_stack([np.cross(down, forward), down, forward])
     perturbation = scenario.perturbation
     tilt = Rotation.from_rotvec(_random_unit(rng) * np.radians(rng.uniform(0, perturbation.angle_deg)))
     offset = rng.uniform(-perturbation.position_m, perturbation.position_m, 3)
@@ -438,17 +818,131 @@ def _build_positions(scenario: Scenario, serials: list[str], rng: np.random.Gene
 
 
 def _enclosure(scenario: Scenario) -> tuple[Primitive, ...]:
-    half = np.append(np.asarray(scenario.booth_size_m) / 2 + WALL_CLEARANCE_M, CEILING_HEIGHT_M / 2)
+    """The booth's floor, walls and ceiling: one box seen from inside. An open side moves that
+    wall ``open_side_distance_m`` out, where the room around the booth ends."""
+    low, high = wall_offsets(scenario)
+    for side in scenario.walls.open_sides:
+        axis, sign = SIDES[side]
+        if sign > 0:
+            high[axis] += scenario.walls.open_side_distance_m
+        else:
+            low[axis] -= scenario.walls.open_side_distance_m
+    centre = np.append((low + high) / 2, CEILING_HEIGHT_M / 2)
+    half = np.append((high - low) / 2, CEILING_HEIGHT_M / 2)
     wall = Material.WALL
     return (
         Box(
-            world_from_box=make_transform(np.eye(3), [0.0, 0.0, CEILING_HEIGHT_M / 2]),
+            world_from_box=make_transform(np.eye(3), centre),
             half_extents_m=half,
             material=wall,
             inside=True,
             face_materials=(wall, wall, wall, wall, Material.CEILING, Material.FLOOR),
         ),
     )
+
+
+def wall_offsets(scenario: Scenario) -> tuple[np.ndarray, np.ndarray]:
+    """The booth walls' positions: (x, y) of the -x/-y walls and of the +x/+y walls, metres."""
+    half = np.asarray(scenario.booth_size_m) / 2 + WALL_CLEARANCE_M
+    return -half, half.copy()
+
+
+def _scene_variations(scenario: Scenario, rng: np.random.Generator) -> tuple[Primitive, ...]:
+    """Curtains, stands and the furniture beyond open sides, each drawn from ``rng`` only when on
+    (so a booth without them builds exactly as before they existed)."""
+    parts: list[Primitive] = [_curtain(scenario, side, rng) for side in scenario.walls.curtain_sides]
+    occlusion = scenario.occlusion
+    for _ in range(occlusion.rods):
+        distance, angle = rng.uniform(*occlusion.rod_distance_m), rng.uniform(0, 2 * np.pi)
+        foot = distance * np.array([np.cos(angle), np.sin(angle), 0.0])
+        parts.append(Cylinder(foot, foot + WORLD_UP * STAND_HEIGHT_M, occlusion.rod_radius_m, Material.OCCLUDER))
+    for side in scenario.walls.open_sides:
+        parts.extend(_furniture(scenario, side, rng))
+    return tuple(parts)
+
+
+def _curtain(scenario: Scenario, side: str, rng: np.random.Generator) -> Curtain:
+    walls = scenario.walls
+    axis, sign = SIDES[side]
+    low, high = wall_offsets(scenario)
+    wall_at = high[axis] if sign > 0 else low[axis]
+    other = 1 - axis
+    inward = np.zeros(3)
+    inward[axis] = -sign
+    along = np.zeros(3)
+    along[other] = 1.0
+    origin = np.zeros(3)
+    origin[axis] = wall_at - sign * (walls.curtain_gap_m + walls.curtain_fold_depth_m / 2)
+    rotation = np.column_stack([inward, along, np.cross(inward, along)])
+    if rotation[2, 2] < 0:  # keep z up: flip the along axis
+        rotation[:, 1] *= -1
+        rotation[:, 2] *= -1
+    return Curtain(
+        world_from_curtain=make_transform(rotation, origin),
+        half_width_m=float(high[other] - low[other]) / 2,
+        height_m=walls.curtain_height_m,
+        fold_amplitude_m=walls.curtain_fold_depth_m / 2,
+        fold_width_m=walls.curtain_fold_width_m,
+        phase_rad=float(rng.uniform(0, 2 * np.pi)),
+    )
+
+
+def _furniture(scenario: Scenario, side: str, rng: np.random.Generator) -> list[Primitive]:
+    """A desk out in the room beyond an open side and a shelf against its far wall."""
+    axis, sign = SIDES[side]
+    low, high = wall_offsets(scenario)
+    booth_wall = high[axis] if sign > 0 else low[axis]
+    distance = scenario.walls.open_side_distance_m
+    other = 1 - axis
+    parts: list[Primitive] = []
+    for half_extents, out_m in (
+        (DESK_HALF_M, distance * rng.uniform(0.3, 0.6)),
+        (SHELF_HALF_M, distance - SHELF_HALF_M[0] - FURNITURE_GAP_M),
+    ):
+        centre = np.zeros(3)
+        centre[axis] = booth_wall + sign * max(out_m, half_extents[0] + FURNITURE_GAP_M)
+        centre[other] = rng.uniform(low[other], high[other]) * FURNITURE_SPREAD
+        centre[2] = half_extents[2]
+        half = np.empty(3)
+        half[axis], half[other], half[2] = half_extents  # (depth away from the booth, width along it, height)
+        parts.append(Box(make_transform(np.eye(3), centre), half, Material.FURNITURE))
+    return parts
+
+
+def _place_people(
+    scenario: Scenario, positions: tuple[CubePosition, ...], rng: np.random.Generator
+) -> tuple[CubePosition, ...]:
+    """Each position with a person standing beside the cube, facing it (when the scenario has one)."""
+    if not scenario.occlusion.person:
+        return positions
+    placed = []
+    low, high = wall_offsets(scenario)
+    for position in positions:
+        centre = position.world_from_cube[:2, 3]
+        distance, angle = rng.uniform(*scenario.occlusion.person_distance_m), rng.uniform(0, 2 * np.pi)
+        spot = np.clip(centre + distance * np.array([np.cos(angle), np.sin(angle)]),
+                       low + PERSON_WALL_CLEARANCE_M, high - PERSON_WALL_CLEARANCE_M)
+        facing = np.arctan2(*(centre - spot)[::-1])
+        placed.append(dataclasses.replace(position, person_pose=(float(spot[0]), float(spot[1]), float(facing))))
+    return tuple(placed)
+
+
+def person(position: CubePosition) -> tuple[Primitive, ...]:
+    """The person standing at ``position.person_pose`` (none if nobody does): legs, torso, arms
+    and head, about 1.75 m tall, facing the cube."""
+    if position.person_pose is None:
+        return ()
+    x, y, yaw = position.person_pose
+    facing = np.array([np.cos(yaw), np.sin(yaw), 0.0])
+    side = np.array([-facing[1], facing[0], 0.0])
+    foot = np.array([x, y, 0.0])
+    parts: list[Primitive] = []
+    for lateral, radius, bottom, top, material in PERSON_LIMBS:
+        base = foot + side * lateral
+        parts.append(Cylinder(base + WORLD_UP * bottom, base + WORLD_UP * top, radius, material))
+    torso = make_transform(Rotation.from_euler("z", yaw), foot + WORLD_UP * PERSON_TORSO_CENTRE_M)
+    parts.append(Box(torso, PERSON_TORSO_HALF_M, Material.CLOTHES))
+    return tuple(parts)
 
 
 def _pillars(scenario: Scenario) -> tuple[Primitive, ...]:
@@ -492,7 +986,10 @@ def _distractors(scenario: Scenario, rng: np.random.Generator) -> list[Primitive
         DISTRACTOR_BOX_HALF_M[2],
     ]
     box_yaw = Rotation.from_euler("z", rng.uniform(-DISTRACTOR_YAW_MAX_DEG, DISTRACTOR_YAW_MAX_DEG), degrees=True)
-    wall_x = rng.choice([-1.0, 1.0]) * (scenario.booth_size_m[0] / 2 + WALL_CLEARANCE_M - TOWEL_HALF_M[0] - TOWEL_GAP_M)
+    wall_side = rng.choice([-1.0, 1.0])
+    if ("+x" if wall_side > 0 else "-x") in scenario.walls.open_sides:
+        wall_side = -wall_side  # the towel hangs on a wall that is there
+    wall_x = wall_side * (scenario.booth_size_m[0] / 2 + WALL_CLEARANCE_M - TOWEL_HALF_M[0] - TOWEL_GAP_M)
     towel_centre = [wall_x, rng.uniform(-TOWEL_SHIFT_M, TOWEL_SHIFT_M), rng.uniform(*TOWEL_HEIGHT_M)]
     return [
         Box(make_transform(box_yaw, box_centre), DISTRACTOR_BOX_HALF_M, Material.DISTRACTOR),
