@@ -1,5 +1,6 @@
 """The capture desk: sessions and captures (one at a time, durable files, rows, events,
-idempotency), and who may use the cameras between captures and live previews."""
+idempotency), and camera previews (each camera's latest frame: a live camera's newest streamed
+one, which a capture never waits for)."""
 
 from __future__ import annotations
 
@@ -14,7 +15,6 @@ from pathlib import Path
 from typing import Any
 
 from calibration.features import FeatureParams
-from calibration.rgbd import RGBDFrame
 from cameras.capture import (
     CameraSummary,
     CaptureManager,
@@ -27,25 +27,15 @@ from cameras.capture import (
     recover_session,
 )
 from cameras.errors import CameraError, CaptureError
+from cameras.interface import CameraBackend
 from cameras.isolation import IsolatedPool
 from cameras.recording_set import GROUND_TRUTH_FILE
-from service.errors import (
-    CaptureBusyError,
-    CaptureFailedError,
-    IdempotencyMismatchError,
-    NoFrameError,
-    PreviewBusyError,
-)
+from service.errors import CaptureBusyError, CaptureFailedError, IdempotencyMismatchError, NoFrameError
 from service.exports import write_text_atomically
-from service.previews import Preview, PreviewTap, render_preview
+from service.previews import Preview, render_preview
 from service.simulated_booth import simulated_ground_truth
 from service.store import IdempotentRequest, NotFoundError, SessionRecord, Store
 
-LIVE_PREVIEW_HEIGHT = 0  # the live booth ignores the height of a capture
-PREVIEW_FRAMES = 1
-PREVIEW_WAIT_S = 2.0  # a live preview waits this long for another camera's preview before showing the last frame
-PREVIEW_RETRY_AFTER_S = 1  # Retry-After of a preview refused while the cameras are busy
-PREVIEW_DRAIN_S = 30.0  # a capture waits this long for the live preview in flight (bounded by its own timeouts)
 INTERRUPTED_CAPTURE = "interrupted: the service stopped during this capture (found at start-up)"
 EVENT_BATCH = 500  # events read per query when start-up looks for captures without an end
 
@@ -70,55 +60,24 @@ def _request_hash(body: Mapping[str, Any]) -> str:
 
 
 class CameraGate:
-    """Who may use the cameras: one capture at a time, live previews one at a time, captures first.
-
-    A second capture is refused (CaptureBusyError naming the running one); a capture never is for a
-    preview: it waits for the one preview in flight to end, and no preview starts while it runs or
-    waits. A preview that cannot have the cameras within its wait gets ``False`` (show the last frame).
-    """
+    """One capture at a time: a second one is refused (CaptureBusyError naming the running one).
+    Previews never take the cameras: they read each camera's latest frame."""
 
     def __init__(self) -> None:
-        self._condition = threading.Condition()
-        self._capture = ""  # what is capturing (or waiting to), "" when nothing
-        self._preview = ""  # the camera being previewed, "" when none
-
-    @property
-    def capturing(self) -> str:
-        with self._condition:
-            return self._capture
+        self._lock = threading.Lock()
+        self._capture = ""  # what is capturing, "" when nothing
 
     @contextlib.contextmanager
     def capture(self, what: str) -> Iterator[None]:
-        with self._condition:
+        with self._lock:
             if self._capture:
                 raise CaptureBusyError(f"{self._capture} is running; try again when it has finished")
             self._capture = what
-            if not self._condition.wait_for(lambda: not self._preview, timeout=PREVIEW_DRAIN_S):
-                self._capture = ""
-                self._condition.notify_all()
-                raise CaptureFailedError(f"{what}: the live preview of camera {self._preview} did not end within "
-                                         f"{PREVIEW_DRAIN_S:g} s; the camera process may be hung")
         try:
             yield
         finally:
-            with self._condition:
+            with self._lock:
                 self._capture = ""
-                self._condition.notify_all()
-
-    @contextlib.contextmanager
-    def preview(self, serial: str) -> Iterator[bool]:
-        with self._condition:
-            free = self._condition.wait_for(lambda: self._capture or not self._preview, timeout=PREVIEW_WAIT_S)
-            granted = bool(free) and not self._capture
-            if granted:
-                self._preview = serial
-        try:
-            yield granted
-        finally:
-            if granted:
-                with self._condition:
-                    self._preview = ""
-                    self._condition.notify_all()
 
 
 class CaptureDesk:
@@ -131,7 +90,7 @@ class CaptureDesk:
     ``extractor`` the worker processes that extract each capture's cube (kept for the calibration).
     """
 
-    def __init__(self, store: Store, backend: PreviewTap, sessions_dir: Path, feature_params: FeatureParams,
+    def __init__(self, store: Store, backend: CameraBackend, sessions_dir: Path, feature_params: FeatureParams,
                  min_free_bytes: int = 0, extractor: IsolatedPool | None = None) -> None:
         self.store = store
         self.backend = backend
@@ -142,13 +101,13 @@ class CaptureDesk:
         self._gate = CameraGate()
         # the rendered preview of each camera's latest frame, in memory only: segmenting and fitting
         # the cube again for every refresh of an unchanged frame is what slowed the page's first load
-        self._previews: dict[str, tuple[RGBDFrame, Preview]] = {}
+        self._previews: dict[str, tuple[tuple[int, float], Preview]] = {}  # serial -> (frame number, stamp)
         self._previews_lock = threading.Lock()
 
     def create_session(self, kind: str = "full", name: str = "") -> SessionRecord:
         session = self.store.create_session(kind, name)
         ensure_session(self.sessions_dir / session.folder, self.backend.booth)
-        truth = simulated_ground_truth(self.backend.inner)
+        truth = simulated_ground_truth(self.backend)
         if truth is not None:  # a simulated booth knows the answer: reports measure against it
             write_text_atomically(self.sessions_dir / session.folder / GROUND_TRUTH_FILE, json.dumps(truth, indent=1))
         self.store.add_event("session", {"session_id": session.id, "kind": kind})
@@ -256,36 +215,22 @@ class CaptureDesk:
         return self.capture(session_id, height, request)
 
     def preview(self, serial: str) -> Preview:
-        """The camera's preview: a fresh frame on the live booth (the last one while the cameras are
-        busy capturing), the last captured one otherwise."""
+        """The camera's preview: its latest frame (a live camera's newest streamed one, a simulated
+        booth's last captured one), rendered once per frame."""
         booth = self.backend.booth
         if serial not in booth.serials:
             raise NotFoundError(f"camera {serial} is not in this booth")
-        frame = self._live_frame(serial) if self.backend.name == "live" else self.backend.latest(serial)
+        frame = self.backend.latest_frame(serial)
         if frame is None:
-            raise NoFrameError(f"camera {serial} has no frame yet: capture a position first ({self.backend.name} "
-                               "booth: previews show the last capture)")
+            waiting = ("it has not streamed a settled frame yet" if self.backend.name == "live"
+                       else f"capture a position first ({self.backend.name} booth: previews show the last capture)")
+            raise NoFrameError(f"camera {serial} has no frame yet: {waiting}")
+        key = (frame.depth_frame_number, frame.depth_timestamp_ms)
         with self._previews_lock:
             cached = self._previews.get(serial)
-        if cached is not None and cached[0] is frame:
+        if cached is not None and cached[0] == key:
             return cached[1]
         preview = render_preview(frame, self.feature_params, booth.cube_edge_m)
         with self._previews_lock:
-            self._previews[serial] = (frame, preview)
+            self._previews[serial] = (key, preview)
         return preview
-
-    def _live_frame(self, serial: str) -> RGBDFrame | None:
-        """A fresh frame of ``serial``, or, while a capture or another preview holds the cameras, its
-        last frame; PreviewBusyError when it has none yet."""
-        with self._gate.preview(serial) as granted:
-            if granted:
-                for result in self.backend.capture(LIVE_PREVIEW_HEIGHT, PREVIEW_FRAMES, [serial]).results:
-                    if result.error is not None:
-                        raise CaptureFailedError(str(result.error))
-                return self.backend.latest(serial)
-        last = self.backend.latest(serial)
-        if last is None:
-            busy = self._gate.capturing or "another camera's preview"
-            raise PreviewBusyError(f"camera {serial}: {busy} is using the cameras and this camera has no earlier "
-                                   f"frame; try again in {PREVIEW_RETRY_AFTER_S} s", PREVIEW_RETRY_AFTER_S)
-        return last

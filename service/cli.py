@@ -265,6 +265,7 @@ def _service_settings(args: argparse.Namespace) -> Settings:
     return load_settings(
         data_dir=Path(args.data) if getattr(args, "data", None) else None,
         playback_dir=Path(args.playback) if getattr(args, "playback", None) else None,
+        dds_domain=getattr(args, "dds_domain", None),
         host=getattr(args, "host", None),
         port=getattr(args, "port", None),
     )
@@ -284,6 +285,8 @@ def _add_serve(commands: argparse._SubParsersAction) -> None:
         "Settings also come from BOOTH_* environment variables and the TOML file named by BOOTH_SETTINGS_FILE.",
     )
     parser.add_argument("--playback", metavar="DIR", help="serve this recording set as the booth")
+    parser.add_argument("--dds-domain", metavar="N", type=int,
+                        help="also find live cameras served over DDS on domain N (by `booth camera-host`)")
     parser.add_argument("--data", metavar="DIR", help="data folder: database, sessions, versions (default: booth-data)")
     parser.add_argument("--host", metavar="H", help="address to listen on (default: 127.0.0.1)")
     parser.add_argument("--port", metavar="N", type=int, help="port to listen on (default: 8000)")
@@ -337,6 +340,8 @@ def _add_recalibrate(commands: argparse._SubParsersAction) -> None:
         "while `booth serve` holds the same cameras.",
     )
     parser.add_argument("--playback", metavar="DIR", help="use this recording set as the booth")
+    parser.add_argument("--dds-domain", metavar="N", type=int,
+                        help="also find live cameras served over DDS on domain N (by `booth camera-host`)")
     parser.add_argument("--data", metavar="DIR", help="data folder (default: booth-data)")
     parser.set_defaults(handler=_service_command(_recalibrate))
 

@@ -8,13 +8,12 @@ import asyncio
 from dataclasses import dataclass, field
 
 from cameras.booth_config import load_booth_config
-from cameras.interface import CameraBackend
+from cameras.interface import CameraBackend, register_backend
 from cameras.isolation import IsolatedPool
 from service.auth import token_hash
 from service.capture_desk import CaptureDesk
 from service.nightly import CronSchedule, NightlyHandler, parse_cron
-from service.pipeline import DEFAULT_METHOD, booth_feature_params
-from service.previews import PreviewTap
+from service.pipeline import DEFAULT_METHOD, booth_feature_params, segmentation_params
 from service.publishing import GateMargins, Publisher
 from service.settings import Settings, SettingsError
 from service.store import Store, open_store
@@ -30,7 +29,7 @@ class ServiceContext:
     publisher: Publisher
     worker: Worker
     desk: CaptureDesk
-    backend: PreviewTap
+    backend: CameraBackend
     schedule: CronSchedule | None
     settings_token_hash: str | None = None
     tasks: list[asyncio.Task[None]] = field(default_factory=list)
@@ -51,7 +50,8 @@ def open_backend(settings: Settings) -> CameraBackend:
         return PlaybackBackend(settings.playback_dir, workers=settings.workers)
     from cameras.live import LiveBackend  # noqa: PLC0415
 
-    return LiveBackend(load_booth_config(settings.booth_file))
+    booth = load_booth_config(settings.booth_file)
+    return LiveBackend(booth, dds_domain=settings.dds_domain, segmentation=segmentation_params(booth))
 
 
 def worker_config(settings: Settings) -> WorkerConfig:
@@ -70,13 +70,13 @@ def build_context(settings: Settings, backend: CameraBackend | None = None) -> S
     publisher = Publisher(store, settings.versions_dir)
     worker = Worker(store, publisher, worker_config(settings),
                     {JobKind.CALIBRATE: CalibrateHandler(), JobKind.NIGHTLY: NightlyHandler()})
-    tap = PreviewTap(backend if backend is not None else open_backend(settings))
-    params = booth_feature_params(tap.booth)
-    desk = CaptureDesk(store, tap, settings.sessions_dir, params, settings.min_free_bytes,
+    booth = register_backend(backend if backend is not None else open_backend(settings))
+    params = booth_feature_params(booth.booth)
+    desk = CaptureDesk(store, booth, settings.sessions_dir, params, settings.min_free_bytes,
                        IsolatedPool(settings.workers))
     schedule = parse_cron(settings.nightly_cron) if settings.nightly_cron else None
     secret = settings.admin_token.get_secret_value().strip() if settings.admin_token else ""
-    return ServiceContext(settings, store, publisher, worker, desk, tap, schedule,
+    return ServiceContext(settings, store, publisher, worker, desk, booth, schedule,
                           token_hash(secret) if secret else None)
 
 

@@ -20,12 +20,3 @@ class IdempotencyMismatchError(ServiceError):
 
 class NoFrameError(NotFoundError):
     """Raised when a preview is asked of a simulated camera that has not been captured yet."""
-
-
-class PreviewBusyError(ServiceError):
-    """Raised when a live preview cannot use the cameras now (a capture, or another camera's preview,
-    is running) and the camera has no earlier frame to show; ``retry_after_s`` says when to ask again."""
-
-    def __init__(self, message: str, retry_after_s: int) -> None:
-        super().__init__(message)
-        self.retry_after_s = retry_after_s

@@ -1,12 +1,9 @@
-"""Camera previews: the latest frame of each camera kept in memory (never on disk), and its JPEG
-with the cube mask drawn and what the cube check found."""
+"""Camera previews: a camera's latest frame (the backend keeps it in memory, never on disk) as a
+JPEG with the cube mask drawn, and what the cube check found."""
 
 from __future__ import annotations
 
-import threading
-from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
-from typing import Any
 
 import cv2
 import numpy as np
@@ -17,61 +14,12 @@ from calibration.features import FeatureParams, observe_cube_with_diagnostics
 from calibration.observation import CubeObservation
 from calibration.rgbd import RGBDFrame
 from calibration.transforms import apply_transform
-from cameras.interface import Burst, CameraBackend, CameraHealth, CameraResult, register_backend
-from cameras.recording import DeviceInfo
 from service.errors import CaptureFailedError
 
 JPEG_QUALITY = 85
 MASK_COLOUR_RGB = (255, 0, 255)  # magenta: never the cube's green
 MASK_ALPHA = 0.45  # how strongly the mask tints the colour image
 MASK_SPLAT_PX = 5  # depth-pixel mask points are dilated this much in the colour image
-
-
-class PreviewTap:
-    """A CameraBackend that keeps each camera's latest frame in memory (never on disk) for previews."""
-
-    def __init__(self, backend: CameraBackend) -> None:
-        self._backend = register_backend(backend)
-        self.inner = self._backend
-        self._latest: dict[str, RGBDFrame] = {}
-        self._lock = threading.Lock()
-
-    @property
-    def name(self) -> str:
-        return self._backend.name
-
-    @property
-    def booth(self) -> Any:
-        return self._backend.booth
-
-    def list_devices(self) -> tuple[DeviceInfo, ...]:
-        return self._backend.list_devices()
-
-    def open(self, profile: Any = None) -> None:
-        self._backend.open(profile)
-
-    def health(self) -> dict[str, CameraHealth]:
-        return self._backend.health()
-
-    def close(self) -> None:
-        self._backend.close()
-
-    def capture(self, height: int, frames: int, serials: Sequence[str] | None = None) -> Burst:
-        burst = self._backend.capture(height, frames, serials)
-        return Burst(burst.source, self._tap(burst.results))
-
-    def _tap(self, results: Iterator[CameraResult]) -> Iterator[CameraResult]:
-        for result in results:
-            if result.recording is not None:
-                frames = result.recording.frames()
-                if frames:
-                    with self._lock:
-                        self._latest[result.serial] = frames[len(frames) // 2]
-            yield result
-
-    def latest(self, serial: str) -> RGBDFrame | None:
-        with self._lock:
-            return self._latest.get(serial)
 
 
 @dataclass(frozen=True, slots=True)

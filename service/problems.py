@@ -18,7 +18,6 @@ from service.errors import (
     CaptureBusyError,
     CaptureFailedError,
     IdempotencyMismatchError,
-    PreviewBusyError,
 )
 from service.publishing import PublishError
 from service.store import ConflictError, NotFoundError, StoreError
@@ -38,7 +37,6 @@ ERROR_STATUS: dict[type[Exception], int] = {
     IdempotencyMismatchError: 422,
     UnknownMethodError: 422,
     CaptureFailedError: 503,
-    PreviewBusyError: 503,
     CameraError: 503,
     CaptureStorageError: 507,
     PublishError: 500,
@@ -65,8 +63,6 @@ async def _domain_error(request: Request, error: Exception) -> JSONResponse:
     status = _status_of(error)
     headers = {"WWW-Authenticate": "Bearer"} if status == HTTPStatus.UNAUTHORIZED else None
     extra = None
-    if isinstance(error, PreviewBusyError):
-        headers = {"Retry-After": str(error.retry_after_s)}
     if isinstance(error, CaptureStorageError):
         extra = {"folder": str(error.folder), "free_bytes": error.free_bytes, "needed_bytes": error.needed_bytes}
     return problem(status, str(error), request.url.path, headers, extra)

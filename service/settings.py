@@ -20,6 +20,7 @@ from pydantic_settings import (
     TomlConfigSettingsSource,
 )
 
+from cameras.dds import DOMAIN_MAX, DOMAIN_MIN
 from service.store import ServiceError
 
 ENV_PREFIX = "BOOTH_"
@@ -49,6 +50,8 @@ class Settings(BaseSettings):
     port: int = Field(DEFAULT_PORT, ge=1, le=65535)
     playback_dir: Path | None = None  # serve this recording set as the booth instead of live cameras
     booth_config: Path | None = None  # booth.toml of the live booth (default: <data_dir>/booth.toml)
+    # the live booth also finds cameras served over DDS on this domain (`booth camera-host`); None: USB only
+    dds_domain: int | None = Field(None, ge=DOMAIN_MIN, le=DOMAIN_MAX)
     demo: bool = False
     admin_token: SecretStr | None = None  # optional bootstrap admin token (else `booth token create`)
     allowed_hosts: list[str] = []  # Host headers accepted on state-changing requests ("*": any)
@@ -90,6 +93,13 @@ class Settings(BaseSettings):
 
             parse_cron(value)
         return value.strip()
+
+    @model_validator(mode="after")
+    def _dds_for_the_live_booth(self) -> Settings:
+        if self.dds_domain is not None and self.playback_dir is not None:
+            raise ValueError("dds_domain finds live cameras; a recording set served with playback_dir has none "
+                             "(serve it over DDS with `booth camera-host --playback` instead)")
+        return self
 
     @model_validator(mode="after")
     def _no_placeholder_token(self) -> Settings:

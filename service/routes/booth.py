@@ -15,4 +15,4 @@ router = APIRouter(prefix="/api", tags=["booth"], responses=READ_ERRORS)
 def booth(_: ReaderDep, context: ContextDep) -> BoothOut:
     layout = context.backend.booth
     return BoothOut(backend=context.backend.name, reference=layout.reference, rows=[list(row) for row in layout.rows],
-                    cube_edge_m=layout.cube_edge_m, heights=booth_heights(context.backend.inner))
+                    cube_edge_m=layout.cube_edge_m, heights=booth_heights(context.backend))

@@ -53,7 +53,7 @@ def capture(
     desk: DeskDep,
     idempotency_key: Annotated[str | None, Header(max_length=IDEMPOTENCY_KEY_MAX)] = None,
 ) -> CaptureOut:
-    served = booth_heights(desk.backend.inner)  # a simulated booth's (GET /api/booth); empty: the live booth, any
+    served = booth_heights(desk.backend)  # a simulated booth's (GET /api/booth); empty: the live booth, any
     if served and body.height not in served:
         raise ConflictError(f"capture of height {body.height}: this booth serves heights {', '.join(map(str, served))}")
     return CaptureOut.model_validate(desk.capture_once(session_id, body.height, idempotency_key))

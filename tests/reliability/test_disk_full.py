@@ -29,6 +29,7 @@ import httpx
 import pytest
 
 import cameras.capture
+from calibration.rgbd import RGBDFrame
 from cameras.interface import Burst, CameraBackend, StreamProfile
 from cameras.isolation import IsolatedPool
 from cameras.playback_backend import PlaybackBackend
@@ -147,6 +148,9 @@ class DiskFillingBooth:
             with self.ballast.open("wb") as handle:
                 os.posix_fallocate(handle.fileno(), 0, size)
         return self.inner.capture(height, frames, serials)
+
+    def latest_frame(self, serial: str) -> RGBDFrame | None:
+        return self.inner.latest_frame(serial)
 
     def health(self) -> dict:
         return self.inner.health()

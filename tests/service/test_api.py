@@ -18,16 +18,16 @@ import numpy as np
 import pytest
 
 from calibration.metrics import ground_truth_errors
+from calibration.rgbd import RGBDFrame
 from calibration.transforms import make_transform
 from cameras.booth_config import load_booth_config
-from cameras.interface import Burst, CameraResult, Fault, FaultKind, StreamProfile
+from cameras.interface import Burst, Fault, FaultKind, StreamProfile
 from cameras.playback import read_recording
 from cameras.playback_backend import PlaybackBackend
 from cameras.recording_set import load_ground_truth
 from cameras.synth import synthesize
 from service.app import create_app
 from service.auth import create_token
-from service.capture_desk import LIVE_PREVIEW_HEIGHT
 from service.extrinsics_document import ExtrinsicsDocument
 from service.publishing import GateVerdict
 from service.settings import load_settings
@@ -73,6 +73,9 @@ class HeldBackend:
         self.entered.set()
         assert self.release.wait(GATE_WAIT_S)
         return self.inner.capture(height, frames, serials)
+
+    def latest_frame(self, serial: str) -> RGBDFrame | None:
+        return self.inner.latest_frame(serial)
 
     def health(self) -> dict:
         return self.inner.health()
@@ -330,7 +333,7 @@ def test_the_result_views_histograms_and_cloud_come_with_the_version(booth: Boot
 
 # -- every capture ends with an event; live previews never make a capture fail ---------------------
 
-LIVE_WARMUP_S = 0.2  # what a live preview burst spends starting a RealSense and letting its exposure settle
+LIVE_FRAME_S = 0.02  # what reading a live camera's newest frame from the camera process takes
 PREVIEW_POLL_S = 0.05  # each poller's pause between two previews (the page refreshes about once a second)
 CAPTURES_WHILE_POLLING = 3
 
@@ -365,15 +368,15 @@ def test_every_started_capture_ends_with_an_event_also_when_it_fails(
 
 
 class LiveLikeBooth:
-    """A playback booth under the live backend's name, so previews take the live path: each asks the
-    cameras for a fresh one-frame burst, which takes a warm-up as on a real RealSense."""
+    """A playback booth under the live backend's name, so previews take the live path: each reads
+    the camera's newest streamed frame, as from the live camera process's ring buffer."""
 
     name = "live"
 
     def __init__(self, root: Path) -> None:
         self.inner = PlaybackBackend(root)
         self.booth = self.inner.booth
-        self.frames = {path.stem: read_recording(path) for path in sorted((root / "h01-c1").glob("*.bag"))}
+        self.frames = {path.stem: read_recording(path).frames()[0] for path in sorted((root / "h01-c1").glob("*.bag"))}
 
     def list_devices(self) -> tuple:
         return self.inner.list_devices()
@@ -382,11 +385,11 @@ class LiveLikeBooth:
         self.inner.open(profile)
 
     def capture(self, height: int, frames: int, serials: Sequence[str] | None = None) -> Burst:
-        if height != LIVE_PREVIEW_HEIGHT:
-            return self.inner.capture(height, frames, serials)
-        time.sleep(LIVE_WARMUP_S)  # the camera streams for a moment before its first good frame
-        wanted = serials if serials is not None else self.booth.serials
-        return Burst("live", iter([CameraResult(serial, recording=self.frames[serial]) for serial in wanted]))
+        return self.inner.capture(height, frames, serials)
+
+    def latest_frame(self, serial: str) -> RGBDFrame | None:
+        time.sleep(LIVE_FRAME_S)
+        return self.frames.get(serial)
 
     def health(self) -> dict:
         return self.inner.health()
@@ -431,9 +434,7 @@ def test_live_previews_polled_during_captures_never_make_a_capture_fail(
                 poller.join(GATE_WAIT_S)
 
     assert [c.status_code for c in captures] == [201] * CAPTURES_WHILE_POLLING, [c.text for c in captures]
-    assert {status for status, *_ in previews} <= {200, 503}
+    assert {status for status, *_ in previews} == {200}, "a preview never waits for, nor is refused by, a capture"
     assert all(h["cache-control"] == "no-store" for status, h, *_ in previews if status == 200)
-    assert all(h["retry-after"] == "1" for status, h, *_ in previews if status == 503)
-    assert any(status == 200 for status, *_ in previews)
     for start_s, end_s in windows:  # previews were answered while each capture ran
         assert any(asked < end_s and answered > start_s for _, _, asked, answered in previews)

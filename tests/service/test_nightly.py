@@ -221,7 +221,7 @@ def test_what_each_night_did_is_visible_in_the_api(nights: Nights) -> None:
     token = create_token(store, Role.OPERATOR)[1]
     store.close()
     app = create_app(nights.context.settings, context_factory=lambda: build_context(
-        nights.context.settings, nights.context.backend.inner), start_worker=False, start_scheduler=False)
+        nights.context.settings, nights.context.backend), start_worker=False, start_scheduler=False)
     with TestClient(app) as client:
         runs = client.get("/api/nightly", headers={"Authorization": f"Bearer {token}"}).json()
 
