@@ -82,11 +82,43 @@ class BoothConfig:
         raise BoothConfigError(f"camera {serial} is not in booth.toml")
 
 
-UNION_MEMBERS = frozenset({"int", "float", "str", "bool", "list[float]"})  # pydantic names the union member tried
+# pydantic tags a union's errors with the member it tried (``("segmentation", "hue_min", "float")``):
+# a tag is no key, so messages leave it out and say instead what the field accepts.
+UNION_MEMBERS = {"int": "an integer", "float": "a number", "str": "a string", "bool": "true or false",
+                 "list[float]": "a list of numbers"}
 
 
-def _field_path(error: dict[str, Any]) -> str:
-    return ".".join(str(part) for part in error["loc"] if part not in UNION_MEMBERS) or "booth.toml"
+def _key_path(loc: tuple[Any, ...]) -> tuple[Any, ...]:
+    """The keys of an error location, up to the first union member tag."""
+    for index, part in enumerate(loc):
+        if part in UNION_MEMBERS:
+            return loc[:index]
+    return loc
+
+
+def _describe(errors: list[dict[str, Any]]) -> str:
+    """``key.path: what is wrong`` for the first validation error. Where a union refused a value,
+    the member whose complaint is more than a type mismatch speaks (``nan``: "a finite number");
+    when every member only disliked the type, the message says what each would take (the first
+    member's complaint alone would mislead: a list is fine where a number is asked)."""
+    first = errors[0]
+    keys = _key_path(tuple(first["loc"]))
+    if first["type"] == "extra_forbidden":
+        return f"{_dotted(keys)}: unknown key"
+    tried = [error for error in errors if len(error["loc"]) > len(keys) and tuple(error["loc"][: len(keys)]) == keys
+             and error["loc"][len(keys)] in UNION_MEMBERS]
+    members = list(dict.fromkeys(error["loc"][len(keys)] for error in tried))
+    if len(members) < 2:
+        return f"{_dotted(keys)}: {first['msg']}"
+    specific = [error for error in tried if not error["type"].endswith("_type")]
+    if specific:
+        where = keys + tuple(part for part in specific[0]["loc"][len(keys) + 1 :] if part not in UNION_MEMBERS)
+        return f"{_dotted(where)}: {specific[0]['msg']}"
+    return f"{_dotted(keys)}: must be {' or '.join(UNION_MEMBERS[member] for member in members)}"
+
+
+def _dotted(keys: tuple[Any, ...]) -> str:
+    return ".".join(str(part) for part in keys) or BOOTH_FILE
 
 
 def parse_booth_config(data: dict[str, Any], source: str = BOOTH_FILE) -> BoothConfig:
@@ -94,9 +126,7 @@ def parse_booth_config(data: dict[str, Any], source: str = BOOTH_FILE) -> BoothC
     try:
         model = _BoothModel.model_validate(data)
     except ValidationError as error:
-        first = error.errors()[0]
-        message = "unknown key" if first["type"] == "extra_forbidden" else first["msg"]
-        raise BoothConfigError(f"{source}: {_field_path(first)}: {message}") from error
+        raise BoothConfigError(f"{source}: {_describe(error.errors())}") from error
     rows = tuple(tuple(row.cameras) for row in model.rows)
     return BoothConfig(
         rows=rows,

@@ -41,17 +41,31 @@ HOSTILE_UINT32 = (0, 1, 0x7FFFFFFF, 0x80000000, 0xFFFFFFFF)
 HOSTILE_UINT64 = (0, 0x7FFFFFFFFFFFFFFF, 0xFFFFFFFFFFFFFFFF)
 
 
+# Two fixed profiles, never an example database (nothing is written to the work tree, and a run does
+# not depend on what an earlier run found): the default suite replays the same inputs on every
+# machine and every run, so it cannot flake; the reliability run explores new inputs each time. A
+# failure prints its reproduction blob (``@reproduce_failure``) for either.
+DEFAULT_PROFILE = "booth-fuzz-default"
+RELIABILITY_PROFILE = "booth-fuzz-reliability"
+_SUPPRESSED = [HealthCheck.too_slow, HealthCheck.data_too_large, HealthCheck.filter_too_much]
+settings.register_profile(DEFAULT_PROFILE, derandomize=True, database=None, deadline=None, print_blob=True,
+                          suppress_health_check=_SUPPRESSED)
+settings.register_profile(RELIABILITY_PROFILE, derandomize=False, database=None, deadline=None, print_blob=True,
+                          suppress_health_check=_SUPPRESSED)
+
+
+def fuzz_profile(explore: bool) -> settings:
+    """The fixed profile of a fuzz run: derandomised (the default suite) unless ``explore`` (the
+    reliability run)."""
+    return settings.get_profile(RELIABILITY_PROFILE if explore else DEFAULT_PROFILE)
+
+
 def fuzz_settings(examples: int, shrink: bool = True) -> settings:
-    """Hypothesis settings for a fuzz run: the default suite is derandomised (the same inputs on
-    every run, so it cannot flake); the reliability run explores new inputs each time."""
+    """Hypothesis settings for a fuzz run of ``examples`` inputs (see ``fuzz_profile``)."""
     return settings(
+        fuzz_profile(explore=examples >= RELIABILITY_EXAMPLES),
         max_examples=examples,
-        deadline=None,
-        derandomize=examples < RELIABILITY_EXAMPLES,
-        database=None,  # no example database in the work tree; a failure prints its reproduction blob
-        print_blob=True,
         phases=(Phase.explicit, Phase.generate, Phase.shrink) if shrink else (Phase.generate,),
-        suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large],
     )
 
 

@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 import pytest
 import schemathesis
-from hypothesis import HealthCheck, given, settings
+from hypothesis import given, settings
 from hypothesis import strategies as st
 from schemathesis import Case, GenerationMode
 from starlette.types import Receive, Scope, Send
@@ -38,6 +38,7 @@ from service.extrinsics_document import CameraExtrinsics, ExtrinsicsDocument
 from service.publishing import GateVerdict, Publisher
 from service.settings import load_settings
 from service.store import Role, open_store
+from tests.reliability.fuzzing import fuzz_profile
 
 with warnings.catch_warnings():  # starlette prefers httpx2; httpx is what this project installs
     warnings.filterwarnings("ignore", message="Using `httpx` with `starlette.testclient`")
@@ -162,8 +163,7 @@ def test_every_operation_conforms_and_never_fails_on_the_server(api: Any, servic
         operation.as_strategy(GenerationMode.NEGATIVE),
     )
 
-    @settings(max_examples=examples, deadline=None, database=None, derandomize=examples < RELIABILITY_EXAMPLES,
-              suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much])
+    @settings(fuzz_profile(explore=examples >= RELIABILITY_EXAMPLES), max_examples=examples)
     @given(case=cases)
     def call(case: Case) -> None:
         for header in [name for name in case.headers or {} if name.lower() == "idempotency-key"]:

@@ -23,7 +23,7 @@ from hypothesis import strategies as st
 from pydantic import ValidationError
 
 from cameras.bag_writer import write_bag
-from cameras.booth_config import BoothConfig, booth_config_to_toml, load_booth_config
+from cameras.booth_config import UNION_MEMBERS, BoothConfig, booth_config_to_toml, load_booth_config
 from cameras.container import container_facts
 from cameras.db3_writer import write_db3
 from cameras.errors import BoothConfigError, CameraError, RecordingError, ScenarioError
@@ -101,7 +101,8 @@ def test_booth_toml_parses_or_names_the_file_and_the_field(tmp_path: Path, examp
             assert message.startswith(f"{path}: "), message
             if _refused_by_validation(error):
                 detail = error.__cause__.errors()[0]  # type: ignore[union-attr]
-                assert all(str(part) in message for part in detail["loc"]), message
+                keys = [str(part) for part in detail["loc"] if part not in UNION_MEMBERS]  # a member tag is no key
+                assert ".".join(keys) in message, message
             counts["refused"] += 1
             return
         counts["parsed"] += 1
@@ -112,6 +113,12 @@ def test_booth_toml_parses_or_names_the_file_and_the_field(tmp_path: Path, examp
 
 @pytest.mark.parametrize(("text", "says"), [
     ("reference = " + "9" * HUGE_DIGITS, "not valid TOML"),
+    # hypothesis 6.177.1's @reproduce_failure(b'AEEAAUEZQQBBAgAA'): a union-typed key given a table was
+    # refused as "Input should be a valid number", though a list of numbers is as good
+    ('rows = [{cameras = ["a"]}]\nsegmentation = {hue_min = {}}',
+     "segmentation.hue_min: must be a number or a list of numbers$"),
+    ('rows = [{cameras = ["a"]}]\nsegmentation = {hue_min = [1.0, "x"]}',
+     "segmentation.hue_min.1: Input should be a valid"),
     ("rows = " + "[" * DEEP_NESTING + "]" * DEEP_NESTING, "nested too deeply"),
     ("rows = [{cameras = [\"a\"]}]\ncube = {edge_m = nan}", "cube.edge_m"),
 ])
