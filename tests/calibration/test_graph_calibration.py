@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import time
 from dataclasses import replace
 
 import numpy as np
@@ -19,7 +18,6 @@ from tests.calibration.synthetic import SyntheticBooth, make_booth, perturb_cube
 
 MAX_ROTATION_DEG = 0.2
 MAX_TRANSLATION_MM = 2.0
-RUNTIME_BUDGET_S = 2.0  # 12 cameras x 24 positions take ~0.25 s; this only catches blow-ups
 OUTLIER_ANGLE_DEG = 10.0
 OUTLIER_SHIFT_M = 0.05
 
@@ -36,9 +34,7 @@ def assert_accurate(result: CalibrationResult, booth: SyntheticBooth, serials: l
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_recovers_every_camera(seed: int) -> None:
     booth = make_booth(seed)
-    start = time.perf_counter()
-    result = calibrate_paper(booth.observations, booth.rows)
-    assert time.perf_counter() - start < RUNTIME_BUDGET_S
+    result = calibrate_paper(booth.observations, booth.rows)  # its speed: bench/test_graph_speed.py
     assert result.method == "paper"
     assert result.reference_camera == booth.reference
     assert not result.uncalibrated
