@@ -67,6 +67,7 @@ from service.auth import (
 )
 from service.exports import write_text_atomically
 from service.nightly import CronSchedule, NightlyHandler, NightlyScheduler, parse_cron, start_night
+from service.operator_page import operator_page_directory
 from service.pipeline import DEFAULT_METHOD, booth_feature_params
 from service.publishing import GateMargins, Publisher, PublishError
 from service.settings import Settings, SettingsError
@@ -95,7 +96,6 @@ PREVIEW_DRAIN_S = 30.0  # a capture waits this long for the live preview in flig
 INTERRUPTED_CAPTURE = "interrupted: the service stopped during this capture (found at start-up)"
 EVENT_BATCH = 500  # events read per query when start-up looks for captures without an end
 EXTRINSICS_PATH = "/api/extrinsics"
-WEB_DIR = Path(__file__).resolve().parents[1] / "web"  # the operator page, served at / when present
 
 
 class CaptureBusyError(ConflictError):
@@ -769,8 +769,7 @@ def create_app(settings: Settings, *, backend: CameraBackend | None = None, star
                            allow_headers=["Authorization", "Content-Type", "Idempotency-Key", "If-None-Match"])
     app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_body_bytes)
     app.add_middleware(HotPathMiddleware, hot_path=serve_current_fast)
-    if (WEB_DIR / "index.html").is_file():
-        app.mount("/", StaticFiles(directory=WEB_DIR, html=True), name="web")
+    app.mount("/", StaticFiles(directory=operator_page_directory(), html=True), name="web")
     return app
 
 

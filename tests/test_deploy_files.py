@@ -47,10 +47,20 @@ def test_the_container_file_installs_every_package_and_runs_a_valid_command() ->
     text = (DEPLOY / "Containerfile").read_text()
     copied = set(re.findall(r"^COPY (\S+) ", text, flags=re.MULTILINE))
     packages = tomllib.loads((DEPLOY.parent / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"]["find"]
-    assert {name.rstrip("*") for name in packages["include"]} | {"web", "pyproject.toml"} <= copied
+    assert {name.rstrip("*") for name in packages["include"]} | {"pyproject.toml", "constraints.txt"} <= copied
+    installs = [line for line in text.splitlines() if "pip install" in line]
+    assert installs and all("-e " not in line and "-c /tmp/constraints.txt" in line and ".whl" in line
+                            for line in installs), "the image installs the wheel at the tested versions"
     assert "libusb-1.0-0" in text
     cmd = json.loads(re.search(r"^CMD (\[.*\])$", text, flags=re.MULTILINE).group(1))
     build_parser().parse_args(cmd[1:])
+
+
+def test_the_install_guide_installs_the_wheel_at_the_tested_versions() -> None:
+    guide = (DEPLOY / "INSTALL.md").read_text()
+    installs = [line for line in guide.splitlines() if re.search(r"pip install (?!--upgrade)", line)]
+    assert installs and not [line for line in installs if " -e " in line]
+    assert all("-c constraints.txt" in line or "--no-index" in line for line in installs), installs
 
 
 def test_the_install_guide_names_only_files_that_ship() -> None:

@@ -2,6 +2,10 @@
 # Set up everything this project needs on a fresh Debian/Ubuntu machine, then run the demo or the tests.
 #   bash tools/bootstrap.sh demo    install, then render the virtual booth and run the demo
 #   bash tools/bootstrap.sh test    install, then lint and run the test suite
+#   bash tools/bootstrap.sh refresh-constraints
+#                                   resolve the newest versions pyproject.toml allows in a scratch
+#                                   environment and write them to constraints.txt (then run `test`)
+# Python packages are installed at the versions constraints.txt pins: the ones the tests passed with.
 # System packages are installed with apt-get when running as root (or with passwordless sudo);
 # otherwise the script stops and prints the one command an administrator has to run.
 set -euo pipefail
@@ -9,6 +13,7 @@ set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 VENV="${BOOTH_VENV:-$ROOT/.venv}"
 DEMO_DIR="${BOOTH_DEMO_DIR:-$ROOT/demo-data}"
+CONSTRAINTS="$ROOT/constraints.txt"
 APT_PACKAGES=(libusb-1.0-0 chromium)   # pyrealsense2 loads the system libusb-1.0 at import; browser tests drive chromium
 
 say() { printf '\033[1m==> %s\033[0m\n' "$*" >&2; }
@@ -53,17 +58,37 @@ find_python() {
 }
 
 install_python_packages() {
-  local stamp="$VENV/.installed-$(sha256sum "$ROOT/pyproject.toml" | cut -c1-16)"
+  # the stamp names what was installed from: a change to either file reinstalls
+  local stamp="$VENV/.installed-$(cat "$ROOT/pyproject.toml" "$CONSTRAINTS" | sha256sum | cut -c1-16)"
   if [ ! -x "$VENV/bin/python" ]; then
     say "creating the virtual environment in $VENV"
     "$(find_python)" -m venv "$VENV"
   fi
   if [ ! -f "$stamp" ]; then
-    say "installing the project and its dependencies (first run: a few minutes)"
-    "$VENV/bin/python" -m pip install -q --upgrade pip
-    "$VENV/bin/python" -m pip install -q -e "$ROOT[dev]"
+    say "installing the project and its dependencies at the tested versions (first run: a few minutes)"
+    "$VENV/bin/python" -m pip install -q --upgrade -c "$CONSTRAINTS" pip
+    "$VENV/bin/python" -m pip install -q -c "$CONSTRAINTS" -e "$ROOT[dev]"
     rm -f "$VENV"/.installed-* && touch "$stamp"
   fi
+}
+
+refresh_constraints() {
+  local scratch
+  scratch="$(mktemp -d)"
+  trap 'rm -rf "$scratch"' EXIT
+  say "resolving the newest versions pyproject.toml allows, in a scratch environment"
+  "$(find_python)" -m venv "$scratch/venv"
+  "$scratch/venv/bin/python" -m pip install -q --upgrade pip
+  "$scratch/venv/bin/python" -m pip install -q "$ROOT[dev]"
+  {
+    echo "# The versions the tests passed with; tools/bootstrap.sh (the README's commands and CI) installs"
+    echo "# them with \`pip install -c constraints.txt\`. Written by \`bash tools/bootstrap.sh refresh-constraints\`"
+    echo "# ($("$scratch/venv/bin/python" -c 'import platform; print("Python", platform.python_version(), platform.machine())'));"
+    echo "# run \`bash tools/bootstrap.sh test\` on the result before committing it."
+    "$scratch/venv/bin/python" -m pip freeze --all --exclude booth-calibration
+  } > "$CONSTRAINTS.new"
+  mv "$CONSTRAINTS.new" "$CONSTRAINTS"
+  say "wrote $CONSTRAINTS; now run: bash tools/bootstrap.sh test"
 }
 
 run_demo() {
@@ -84,7 +109,8 @@ main() {
   case "$command" in
     demo) install_system_packages; install_python_packages; run_demo ;;
     test) install_system_packages; install_python_packages; run_tests "$@" ;;
-    *) echo "usage: bash tools/bootstrap.sh demo|test [pytest arguments]" >&2; exit 2 ;;
+    refresh-constraints) refresh_constraints ;;
+    *) echo "usage: bash tools/bootstrap.sh demo|test [pytest arguments]|refresh-constraints" >&2; exit 2 ;;
   esac
 }
 
