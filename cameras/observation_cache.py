@@ -40,10 +40,10 @@ from calibration.features import FeatureParams, ObservationDiagnostics, observe_
 from calibration.observation import CubeObservation, FacePlane, RejectedObservation
 from calibration.rgbd import RGBDFrame
 from calibration.scene_planes import ScenePlane
-from cameras.recording import Recording
+from cameras.recording import Recording, SensorCalibration
 
 CACHE_SUFFIX = ".features.npz"
-FORMAT = 1  # bump when the file's layout changes
+FORMAT = 2  # bump when the file's layout changes (2: the recording's colour intrinsics, extrinsic, depth units)
 # The modules whose code decides what feature extraction produces: a change in any invalidates caches.
 EXTRACTION_MODULES = (
     "calibration.camera_model", "calibration.cube_fit", "calibration.faces", "calibration.features",
@@ -80,11 +80,13 @@ class ExtractionKey:
 @dataclass(frozen=True, slots=True, eq=False)
 class CachedExtraction:
     """A kept extraction result: the observation (its ``position`` as the caller names it), the
-    recording's depth intrinsics, and the stage times (s) the extraction took when it was made."""
+    recording's depth intrinsics, and the stage times (s) the extraction took when it was made;
+    ``sensors``: all the recording said about its sensors (the extrinsics document carries them)."""
 
     result: Observation
     depth_intrinsics: Intrinsics | None
     timings_s: dict[str, float]
+    sensors: SensorCalibration | None = None
 
 
 def observe(frames: Sequence[RGBDFrame], position: str, key: ExtractionKey,
@@ -119,7 +121,7 @@ def save_extraction(recording: Path, key: ExtractionKey, extraction: CachedExtra
     path = cache_path(recording)
     arrays, meta = _encode(extraction.result)
     meta.update(key=key.fingerprint(), timings_s=extraction.timings_s,
-                intrinsics=_intrinsics_dict(extraction.depth_intrinsics))
+                intrinsics=_intrinsics_dict(extraction.depth_intrinsics), sensors=_sensors_dict(extraction.sensors))
     temp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     try:
         with open(temp, "wb") as stream:
@@ -143,7 +145,8 @@ def load_extraction(recording: Path, key: ExtractionKey, position: str) -> Cache
             return None
         result = _decode(meta, arrays, position)
         timings = {str(name): float(value) for name, value in meta["timings_s"].items()}
-        return CachedExtraction(result, _intrinsics(meta["intrinsics"]), timings)
+        depth = _intrinsics(meta["intrinsics"])
+        return CachedExtraction(result, depth, timings, _sensors(meta["sensors"], depth))
     except (OSError, ValueError, KeyError, TypeError, IndexError, AttributeError, CalibrationError,
             zipfile.BadZipFile):
         return None  # no file, a torn or foreign one: the recording is read again
@@ -209,10 +212,29 @@ def _intrinsics(values: dict[str, Any] | None) -> Intrinsics | None:
                       tuple(float(c) for c in values["coeffs"]))  # type: ignore[arg-type]
 
 
+def _sensors_dict(sensors: SensorCalibration | None) -> dict[str, Any] | None:
+    if sensors is None:
+        return None
+    return {"color_intrinsics": _intrinsics_dict(sensors.color_intrinsics),
+            "color_from_depth": np.asarray(sensors.color_from_depth, dtype=np.float64).tolist(),
+            "depth_units_m": float(sensors.depth_units_m)}
+
+
+def _sensors(values: dict[str, Any] | None, depth: Intrinsics | None) -> SensorCalibration | None:
+    if values is None or depth is None:
+        return None
+    color_from_depth = np.asarray(values["color_from_depth"], dtype=np.float64)
+    if color_from_depth.shape != (4, 4):
+        raise ValueError(f"color_from_depth: shape {color_from_depth.shape}, expected (4, 4)")
+    return SensorCalibration(depth, _intrinsics(values["color_intrinsics"]), color_from_depth,
+                             float(values["depth_units_m"]))
+
+
 def extract_and_keep(recording: Recording, path: Path, params: FeatureParams, edge_m: float,
                      depth_scale_factor: float) -> ObservationDiagnostics:
     """Feature extraction of the burst just written to ``path``, kept beside it for the calibration."""
     key = ExtractionKey(recording_sha256(path), params, edge_m, depth_scale_factor)
     diagnostics = observe(recording.frames(), path.parent.name, key, clock=time.perf_counter)
-    save_extraction(path, key, CachedExtraction(diagnostics.result, recording.depth_intrinsics, diagnostics.timings_s))
+    save_extraction(path, key, CachedExtraction(diagnostics.result, recording.depth_intrinsics, diagnostics.timings_s,
+                                                recording.sensors))
     return diagnostics

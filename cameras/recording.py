@@ -37,6 +37,19 @@ class StreamFrames:
 
 
 @dataclass(frozen=True, slots=True, eq=False)
+class SensorCalibration:
+    """What a camera's recording says about its sensors, as reconstruction software needs it:
+    depth and colour intrinsics (colour None without a colour stream), ``color_from_depth`` (4, 4)
+    mapping depth-sensor points to colour-sensor points (metres), and the depth units (metres per
+    z16 unit)."""
+
+    depth_intrinsics: Intrinsics
+    color_intrinsics: Intrinsics | None
+    color_from_depth: np.ndarray
+    depth_units_m: float
+
+
+@dataclass(frozen=True, slots=True, eq=False)
 class Recording:
     """One camera's recording: device info, depth (z16) and colour (rgb8) streams and calibration.
 
@@ -55,6 +68,11 @@ class Recording:
     @property
     def serial(self) -> str:
         return self.device.serial
+
+    @property
+    def sensors(self) -> SensorCalibration:
+        """The recording's intrinsics, depth-to-colour extrinsic and depth units."""
+        return SensorCalibration(self.depth_intrinsics, self.color_intrinsics, self.color_from_depth, self.depth_scale)
 
     def frames(self) -> list[RGBDFrame]:
         """Pair every depth frame with the colour frame nearest in time."""

@@ -79,7 +79,7 @@ def calibrate_command(recordings: Path, out: Path, method: str, report: Path | N
     source = {"session": str(recordings), "positions": len(run.recordings.positions),
               "recordings": run.recordings.recording_count}
     booth_frame = run_booth_frame(run) if frame == "booth" else None
-    document = document_from_result(run.result, source, booth_frame=booth_frame)
+    document = document_from_result(run.result, source, booth_frame=booth_frame, sensors=run.sensors)
     write_text_atomically(out, dump_extrinsics(document))
     if report is not None:
         truth = load_ground_truth(recordings) if (recordings / GROUND_TRUTH_FILE).is_file() else None

@@ -5,6 +5,11 @@ Exports (the paper's ``calibrationFile.cfg``) are derived from it. ``booth calib
 adds the optional floor-aligned booth frame (``calibration.booth_frame``): a top-level
 ``booth_frame`` and per camera ``T_booth_from_camera``; both keys are absent otherwise, and
 ``T_reference_from_camera`` stays what it always is.
+
+What reconstruction software needs besides the poses comes from the recordings the calibration
+used, per camera, as optional keys (absent in documents made before them): ``depth_intrinsics``
+and ``color_intrinsics`` (size, fx, fy, ppx, ppy, librealsense's distortion model and its five
+coefficients), ``T_color_from_depth`` (the depth-to-colour extrinsic) and ``depth_units_m``.
 """
 
 from __future__ import annotations
@@ -22,19 +27,26 @@ from pydantic import (
     Field,
     SerializerFunctionWrapHandler,
     ValidationError,
+    ValidationInfo,
     field_validator,
     model_serializer,
 )
 
 from calibration.booth_frame import BoothFrame
+from calibration.camera_model import Distortion, Intrinsics
 from calibration.errors import CalibrationError
 from calibration.metrics import GroupMetrics, Table1
 from calibration.result import CalibrationResult
 from calibration.transforms import check_transform
+from cameras.recording import SensorCalibration
 
 DOCUMENT_UNITS = "metres"
 REFERENCE_FRAME, BOOTH_FRAME = "reference", "booth"
 FRAMES = (REFERENCE_FRAME, BOOTH_FRAME)  # what `booth calibrate/export --frame` take
+
+
+OPTIONAL_CAMERA_KEYS = ("T_booth_from_camera", "depth_intrinsics", "color_intrinsics", "T_color_from_depth",
+                        "depth_units_m")  # absent, not null, when unknown: older readers see the keys they know
 
 
 def _rigid_matrix(matrix: list[list[float]], name: str) -> list[list[float]]:
@@ -69,6 +81,34 @@ class BoothFrameEntry(BaseModel):
         return np.asarray(self.T_booth_from_reference, dtype=np.float64)
 
 
+class IntrinsicsEntry(BaseModel):
+    """One stream's intrinsics as librealsense reports them: image ``width`` x ``height`` (pixels),
+    focal lengths ``fx``, ``fy`` and principal point ``ppx``, ``ppy`` in pixels (pixel (u, v) is
+    column u, row v; integer coordinates are pixel centres), the distortion ``model``
+    (``rs2_distortion`` name, e.g. "brown_conrady", "inverse_brown_conrady", "none") and its five
+    ``coeffs`` (k1, k2, p1, p2, k3)."""
+
+    model_config = ConfigDict(extra="allow")
+
+    width: int = Field(gt=0)
+    height: int = Field(gt=0)
+    fx: float = Field(gt=0)
+    fy: float = Field(gt=0)
+    ppx: float
+    ppy: float
+    model: Distortion = Distortion.NONE
+    coeffs: list[float] = Field(default=[0.0] * 5, min_length=5, max_length=5)
+
+    @classmethod
+    def of(cls, intrinsics: Intrinsics) -> IntrinsicsEntry:
+        return cls(width=intrinsics.width, height=intrinsics.height, fx=intrinsics.fx, fy=intrinsics.fy,
+                   ppx=intrinsics.ppx, ppy=intrinsics.ppy, model=intrinsics.model, coeffs=list(intrinsics.coeffs))
+
+    def to_intrinsics(self) -> Intrinsics:
+        return Intrinsics(self.width, self.height, self.fx, self.fy, self.ppx, self.ppy, self.model,
+                          tuple(self.coeffs))  # type: ignore[arg-type]  # five, validated
+
+
 class CameraExtrinsics(BaseModel):
     """One camera's entry: its pose in the reference camera's frame and how well it is known.
 
@@ -99,28 +139,42 @@ class CameraExtrinsics(BaseModel):
     verdict: str = "unchecked"
     verdict_reason: str = ""
     T_booth_from_camera: list[list[float]] | None = None
+    depth_intrinsics: IntrinsicsEntry | None = None
+    color_intrinsics: IntrinsicsEntry | None = None
+    T_color_from_depth: list[list[float]] | None = None
+    depth_units_m: float | None = Field(None, gt=0)
 
     @field_validator("T_reference_from_camera")
     @classmethod
     def _rigid(cls, matrix: list[list[float]]) -> list[list[float]]:
         return _rigid_matrix(matrix, "T_reference_from_camera")
 
-    @field_validator("T_booth_from_camera")
+    @field_validator("T_booth_from_camera", "T_color_from_depth")
     @classmethod
-    def _rigid_booth(cls, matrix: list[list[float]] | None) -> list[list[float]] | None:
-        return None if matrix is None else _rigid_matrix(matrix, "T_booth_from_camera")
+    def _rigid_optional(cls, matrix: list[list[float]] | None, info: ValidationInfo) -> list[list[float]] | None:
+        return None if matrix is None else _rigid_matrix(matrix, str(info.field_name))
 
     @model_serializer(mode="wrap")
-    def _without_absent_booth_pose(self, handler: SerializerFunctionWrapHandler) -> dict[str, Any]:
-        # Documents without a booth frame keep exactly the keys they always had.
+    def _without_absent_optional_keys(self, handler: SerializerFunctionWrapHandler) -> dict[str, Any]:
+        # Documents without a booth frame or sensor data keep exactly the keys they always had.
         data = handler(self)
-        if self.T_booth_from_camera is None:
-            data.pop("T_booth_from_camera", None)
+        for key in OPTIONAL_CAMERA_KEYS:
+            if getattr(self, key) is None:
+                data.pop(key, None)
         return data
 
     @property
     def matrix(self) -> np.ndarray:
         return np.asarray(self.T_reference_from_camera, dtype=np.float64)
+
+    def sensors(self) -> SensorCalibration | None:
+        """The camera's intrinsics, depth-to-colour extrinsic and depth units (None when the document
+        does not carry its depth intrinsics and units: made before they were added)."""
+        if self.depth_intrinsics is None or self.depth_units_m is None:
+            return None
+        color_from_depth = np.eye(4) if self.T_color_from_depth is None else np.asarray(self.T_color_from_depth)
+        color = None if self.color_intrinsics is None else self.color_intrinsics.to_intrinsics()
+        return SensorCalibration(self.depth_intrinsics.to_intrinsics(), color, color_from_depth, self.depth_units_m)
 
 
 class ExtrinsicsDocument(BaseModel):
@@ -150,6 +204,11 @@ class ExtrinsicsDocument(BaseModel):
             if camera.serial == serial:
                 return camera
         raise KeyError(serial)
+
+    def sensors(self) -> dict[str, SensorCalibration]:
+        """What the recordings said about each camera's sensors, for the cameras the document has it for."""
+        found = {camera.serial: camera.sensors() for camera in self.cameras}
+        return {serial: sensors for serial, sensors in found.items() if sensors is not None}
 
     def transforms(self) -> dict[str, np.ndarray]:
         """``T_reference_from_camera`` of every camera, as (4, 4) arrays."""
@@ -225,13 +284,26 @@ def metrics_dict(table: Table1) -> dict[str, Any]:
     }
 
 
+def _sensor_keys(sensors: SensorCalibration | None) -> dict[str, Any]:
+    if sensors is None:
+        return {}
+    color = sensors.color_intrinsics
+    return {"depth_intrinsics": IntrinsicsEntry.of(sensors.depth_intrinsics),
+            "color_intrinsics": None if color is None else IntrinsicsEntry.of(color),
+            "T_color_from_depth": None if color is None else np.asarray(sensors.color_from_depth).tolist(),
+            "depth_units_m": sensors.depth_units_m}
+
+
 def document_from_result(result: CalibrationResult, source: dict[str, Any], version: int = 0,
-                         created_at: str | None = None, booth_frame: BoothFrame | None = None) -> ExtrinsicsDocument:
+                         created_at: str | None = None, booth_frame: BoothFrame | None = None,
+                         sensors: Mapping[str, SensorCalibration] | None = None) -> ExtrinsicsDocument:
     """The extrinsics document of a calibration; uncalibrated cameras are listed with their reasons.
 
     ``booth_frame`` (optional) adds the document's ``booth_frame`` and every camera's
-    ``T_booth_from_camera``.
+    ``T_booth_from_camera``; ``sensors`` (per serial, from the recordings the calibration used)
+    add each camera's intrinsics, depth-to-colour extrinsic and depth units.
     """
+    sensors = sensors or {}
     cameras = [
         CameraExtrinsics(
             serial=camera.serial, row=camera.row, col=camera.col,
@@ -244,6 +316,7 @@ def document_from_result(result: CalibrationResult, source: dict[str, Any], vers
             verdict=camera.verdict, verdict_reason=camera.verdict_reason,
             T_booth_from_camera=None if booth_frame is None
             else booth_frame.in_booth(camera.T_reference_from_camera).tolist(),
+            **_sensor_keys(sensors.get(camera.serial)),
         )
         for camera in result.cameras
     ]

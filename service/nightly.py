@@ -339,7 +339,7 @@ def recalibrate(session_observations: Sequence[CubeObservation], rejected: Seque
     result = calibrate_paper(observations, booth.rows, booth.reference, booth.depth_scale, GraphParams(), rejected)
     if method == GLOBAL_METHOD:
         result = refine(observations, result, booth, RefinementParams(), intrinsics or {}).result
-    document = document_from_result(result, source)
+    document = document_from_result(result, source, sensors=current.sensors())  # a camera's sensors stay its own
     views = calibration_views(observations, result, intrinsics or {})
     return Recalibration(document, relocated, tuple(s for s in moved if s not in relocated), views)
 

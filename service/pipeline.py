@@ -32,6 +32,7 @@ from cameras.errors import BoothConfigError, CameraError
 from cameras.isolation import map_isolated
 from cameras.observation_cache import ExtractionKey, load_extraction, observe, recording_sha256
 from cameras.playback import read_recording
+from cameras.recording import SensorCalibration
 from cameras.recording_set import RecordingSet, open_recording_set
 
 METHODS = ("global", "paper")
@@ -42,13 +43,14 @@ ProgressFactory = Callable[[str], Callable[[int, int], None]]
 @dataclass(frozen=True, slots=True)
 class ObservationOutcome:
     """One camera at one position after feature extraction, with stage times in seconds, and the
-    recording's depth intrinsics (None if it could not be read)."""
+    recording's depth intrinsics and all it says about its sensors (None if it could not be read)."""
 
     serial: str
     position: str
     result: CubeObservation | RejectedObservation
     timings_s: Mapping[str, float]
     depth_intrinsics: Intrinsics | None = None
+    sensors: SensorCalibration | None = None
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -77,6 +79,11 @@ class CalibrationRun:
     def depth_intrinsics(self) -> dict[str, Intrinsics]:
         """Depth intrinsics per serial, from its recordings."""
         return depth_intrinsics(self.outcomes)
+
+    @property
+    def sensors(self) -> dict[str, SensorCalibration]:
+        """Intrinsics, depth-to-colour extrinsic and depth units per serial, from its recordings."""
+        return sensor_calibrations(self.outcomes)
 
     def feature_stage_means_s(self) -> dict[str, float]:
         """Mean seconds per observation of each feature-extraction stage."""
@@ -116,7 +123,8 @@ def observe_recording(path: Path, serial: str, position: str, key: ExtractionKey
         return ObservationOutcome(serial, position, RejectedObservation(serial, position, reason), {})
     diagnostics = observe(recording.frames(), position, key, clock=time.perf_counter)
     timings = {"read": read_s, **diagnostics.timings_s}
-    return ObservationOutcome(serial, position, diagnostics.result, timings, recording.depth_intrinsics)
+    return ObservationOutcome(serial, position, diagnostics.result, timings, recording.depth_intrinsics,
+                              recording.sensors)
 
 
 def kept_observation(path: Path, serial: str, position: str, key: ExtractionKey) -> ObservationOutcome | None:
@@ -127,7 +135,7 @@ def kept_observation(path: Path, serial: str, position: str, key: ExtractionKey)
     if kept is None or kept.result.serial != serial:
         return None
     return ObservationOutcome(serial, position, kept.result, {"kept": time.perf_counter() - started},
-                              kept.depth_intrinsics)
+                              kept.depth_intrinsics, kept.sensors)
 
 
 Task = tuple[Path, str, str, ExtractionKey]  # a recording to read and extract: path, serial, position, key
@@ -172,6 +180,15 @@ def depth_intrinsics(outcomes: Sequence[ObservationOutcome]) -> dict[str, Intrin
     for outcome in outcomes:
         if outcome.depth_intrinsics is not None:
             found.setdefault(outcome.serial, outcome.depth_intrinsics)
+    return found
+
+
+def sensor_calibrations(outcomes: Sequence[ObservationOutcome]) -> dict[str, SensorCalibration]:
+    """What the recordings say about each camera's sensors, per serial (the first that said it)."""
+    found: dict[str, SensorCalibration] = {}
+    for outcome in outcomes:
+        if outcome.sensors is not None:
+            found.setdefault(outcome.serial, outcome.sensors)
     return found
 
 

@@ -256,7 +256,7 @@ class CalibrateHandler:
         context.stage("publishing")
         source = {"session": spec.job.session_id, "job": spec.job.id, "positions": len(run.recordings.positions),
                   "recordings": run.recordings.recording_count}
-        document = document_from_result(run.result, source)
+        document = document_from_result(run.result, source, sensors=run.sensors)
         check_usable(document)
         return JobOutcome(document.model_dump_json(), calibration_report(run, document),
                           {"booth": list(run.recordings.booth.serials)})
