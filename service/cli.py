@@ -146,19 +146,24 @@ def _export(args: argparse.Namespace) -> int:
         Path(args.recordings) if args.recordings else None,
         args.workers,
         frame=args.frame,
+        force=args.force,
     )
 
 
 def _add_export(commands: argparse._SubParsersAction) -> None:
     parser = commands.add_parser(
         "export",
-        help="export an extrinsics document (calibmarker .cfg, merged PLY)",
+        help="export an extrinsics document (calibmarker .cfg, merged PLY, Open3D)",
         description="calibmarker: the paper's calibrationFile.cfg (idCam:k= serial, matCam:k= 16 row-major "
-        "values, k from 0). ply: the cube regions of a recording set merged with these extrinsics.",
+        "values, k from 0). ply: the cube regions of a recording set merged with these extrinsics. open3d: a "
+        "folder of Open3D PinholeCameraParameters per camera and stream, PinholeCameraTrajectory files, and a "
+        "depth-correction map per camera (.npy, one factor per depth pixel), described by its cameras.json.",
     )
     parser.add_argument("extrinsics", help="an extrinsics JSON written by booth calibrate")
-    parser.add_argument("--format", required=True, choices=["calibmarker", "ply"])
-    parser.add_argument("--out", help="output file (calibmarker: default standard output; ply: required)")
+    parser.add_argument("--format", required=True, choices=["calibmarker", "ply", "open3d"])
+    parser.add_argument("--out", help="output (calibmarker: a file, default standard output; ply: a file, required; "
+                        "open3d: a folder, default <extrinsics>-open3d beside the document)")
+    parser.add_argument("--force", action="store_true", help="replace an existing open3d --out folder")
     parser.add_argument("--recordings", help="recording set whose cube regions to merge (ply only)")
     parser.add_argument(
         "--frame",
@@ -169,6 +174,39 @@ def _add_export(commands: argparse._SubParsersAction) -> None:
     )
     parser.add_argument("--workers", type=int, default=2, help="worker processes (default: 2)")
     parser.set_defaults(handler=_export)
+
+
+def _fuse(args: argparse.Namespace) -> int:
+    from service.commands import fuse_command  # noqa: PLC0415
+
+    return fuse_command(Path(args.capture), Path(args.extrinsics), Path(args.out), mesh=args.mesh,
+                        position=args.position, frame=args.frame, voxel_mm=args.voxel_mm, workers=args.workers,
+                        force=args.force)
+
+
+def _add_fuse(commands: argparse._SubParsersAction) -> None:
+    parser = commands.add_parser(
+        "fuse",
+        help="merge one capture of every camera into a coloured PLY (or a mesh) with a calibration applied",
+        description="Each camera's depth (its burst's per-pixel median, flying pixels removed, corrected by the "
+        "document's depth scale and field) lifted with its own intrinsics, coloured from its colour stream and "
+        "placed with its pose: the picture to check a calibration by, or a scan of whoever stood in the booth.",
+    )
+    parser.add_argument("capture", help="a position folder of recordings (<serial>.bag|.db3), or a recording set / "
+                        "session (booth.toml + position folders: name the position with --position if it has more)")
+    parser.add_argument("--extrinsics", required=True, help="the extrinsics JSON to apply")
+    parser.add_argument("--out", required=True, help="the PLY to write")
+    parser.add_argument("--mesh", action="store_true", help="write a TSDF mesh (Open3D ScalableTSDFVolume) instead "
+                        "of the point cloud")
+    parser.add_argument("--position", help="the position of a recording set to fuse (e.g. h01-c1)")
+    parser.add_argument("--frame", default="reference", choices=["reference", "booth"],
+                        help="frame of the output: reference (default) or booth (needs a document calibrated with "
+                        "--frame booth)")
+    parser.add_argument("--voxel-mm", type=float, help="mesh: the TSDF voxel (default 8; 4 for detail); cloud: thin to one point "
+                        "per voxel of this size (default: every point)")
+    parser.add_argument("--workers", type=int, default=2, help="worker processes reading recordings (default: 2)")
+    parser.add_argument("--force", action="store_true", help="replace an existing --out file")
+    parser.set_defaults(handler=_fuse)
 
 
 def _compare(args: argparse.Namespace) -> int:
@@ -373,6 +411,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_inspect(commands)
     _add_calibrate(commands)
     _add_export(commands)
+    _add_fuse(commands)
     _add_compare(commands)
     _add_tune(commands)
     _add_serve(commands)

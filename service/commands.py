@@ -1,4 +1,4 @@
-"""The work behind ``booth calibrate``, ``booth export`` and ``booth compare`` (the CLI only parses)."""
+"""The work behind ``booth calibrate``, ``export``, ``fuse`` and ``compare`` (the CLI only parses)."""
 
 from __future__ import annotations
 
@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from calibration.depth_model import DepthCorrection, correct_observations
+from calibration.errors import CalibrationError
 from calibration.metrics import ground_truth_errors, hausdorff_distance, wasserstein_distance
 from calibration.observation import CubeObservation
 from calibration.refinement import RefinementParams
@@ -17,13 +18,29 @@ from calibration.transforms import rotation_angle_deg, translation_distance_m
 from calibration.uncertainty import UNCHECKED
 from cameras.errors import CameraError
 from cameras.recording_set import GROUND_TRUTH_FILE, load_ground_truth, open_recording_set
-from service.exports import merged_cube_cloud, transforms_in_frame, write_ply, write_text_atomically
+from service.exports import (
+    OPEN3D_MANIFEST,
+    merged_cube_cloud,
+    transforms_in_frame,
+    write_open3d_export,
+    write_ply,
+    write_text_atomically,
+)
 from service.extrinsics_document import (
     ExtrinsicsDocument,
     document_from_result,
     dump_extrinsics,
     load_extrinsics,
     to_calibmarker,
+)
+from service.fusion import (
+    DEFAULT_MESH_VOXEL_M,
+    capture_files,
+    cloud_of,
+    fuse_capture,
+    mesh_of,
+    write_cloud,
+    write_mesh,
 )
 from service.pipeline import (
     CalibrationRun,
@@ -112,11 +129,21 @@ def document_corrections(document: ExtrinsicsDocument) -> dict[str, DepthCorrect
 
 
 def export_command(extrinsics: Path, fmt: str, out: Path | None, recordings: Path | None, workers: int,
-                   frame: str = "reference") -> int:
-    """Export the document as the paper's calibmarker file or as a merged PLY of the cube regions,
-    in the reference frame or (``frame`` "booth") the document's booth frame."""
+                   frame: str = "reference", force: bool = False) -> int:
+    """Export the document as the paper's calibmarker file, as a merged PLY of the cube regions or
+    for Open3D (a folder, default ``<document>-open3d`` beside it), in the reference frame or
+    (``frame`` "booth") the document's booth frame."""
     document = load_extrinsics(extrinsics)
     transforms = transforms_in_frame(document, frame, extrinsics)
+    if fmt == "open3d":
+        folder = out or extrinsics.with_name(f"{extrinsics.stem}-open3d")
+        try:
+            manifest = write_open3d_export(document, transforms, frame, folder, force)
+        except CalibrationError as error:
+            raise CalibrationError(f"{extrinsics}: {error}") from error
+        print(f"wrote {folder}: Open3D camera parameters and depth-correction maps of {len(manifest['cameras'])} "
+              f"cameras ({frame} frame; {OPEN3D_MANIFEST} says which file is which)")
+        return EXIT_OK
     if fmt == "calibmarker":
         text = to_calibmarker(document, transforms)
         if out is None:
@@ -130,6 +157,32 @@ def export_command(extrinsics: Path, fmt: str, out: Path | None, recordings: Pat
     points, owners = _cube_clouds(recordings, [transforms], workers, [document_corrections(document)])[0]
     write_ply(out, points, owners)
     print(f"wrote {out}: {len(points)} points from {len(set(owners.tolist()))} cameras")
+    return EXIT_OK
+
+
+def fuse_command(capture: Path, extrinsics: Path, out: Path, mesh: bool = False, position: str | None = None,
+                 frame: str = "reference", voxel_mm: float | None = None, workers: int = 2,
+                 force: bool = False) -> int:
+    """Merge one capture of every camera into a coloured PLY (or, with ``mesh``, a TSDF mesh) with
+    the document's poses and depth corrections applied (``service.fusion``)."""
+    if out.exists() and not force:
+        raise CameraError(f"{out}: already exists; pass --force to replace it")
+    document = load_extrinsics(extrinsics)
+    poses = transforms_in_frame(document, frame, extrinsics)
+    fused = fuse_capture(capture_files(capture, position), document, poses, workers)
+    for serial, reason in fused.skipped.items():
+        print(f"  left out: camera {serial}: {reason}")
+    cameras = f"{len(fused.scans)} cameras ({frame} frame)"
+    if mesh:
+        triangles, warnings = mesh_of(fused, DEFAULT_MESH_VOXEL_M if voxel_mm is None else voxel_mm / M_TO_MM)
+        for warning in warnings:
+            print(f"  note: {warning}")
+        write_mesh(out, triangles)
+        print(f"wrote {out}: a mesh of {len(triangles.triangles)} triangles from {cameras}")
+    else:
+        cloud = cloud_of(fused, 0.0 if voxel_mm is None else voxel_mm / M_TO_MM)
+        write_cloud(out, cloud)
+        print(f"wrote {out}: {len(cloud.points)} coloured points from {cameras}")
     return EXIT_OK
 
 
