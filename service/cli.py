@@ -50,7 +50,8 @@ def _add_synth(commands: argparse._SubParsersAction) -> None:
     parser.add_argument(
         "--scenario",
         default="standard",
-        help="bundled scenario (standard, quick, hard) or a .toml/.json file (default: standard)",
+        help="bundled scenario (standard, quick, hard, depth_shapes, colour_realism, partial_views, "
+        "curtain_open, other_booth) or a .toml/.json file (default: standard)",
     )
     parser.add_argument("--seed", type=int, default=0, help="random seed (default: 0)")
     parser.add_argument(
@@ -202,8 +203,8 @@ def _add_fuse(commands: argparse._SubParsersAction) -> None:
     parser.add_argument("--frame", default="reference", choices=["reference", "booth"],
                         help="frame of the output: reference (default) or booth (needs a document calibrated with "
                         "--frame booth)")
-    parser.add_argument("--voxel-mm", type=float, help="mesh: the TSDF voxel (default 8; 4 for detail); cloud: thin to one point "
-                        "per voxel of this size (default: every point)")
+    parser.add_argument("--voxel-mm", type=float, help="mesh: the TSDF voxel (default 8; 4 for detail); cloud: "
+                        "thin to one point per voxel of this size (default: every point)")
     parser.add_argument("--workers", type=int, default=2, help="worker processes reading recordings (default: 2)")
     parser.add_argument("--force", action="store_true", help="replace an existing --out file")
     parser.set_defaults(handler=_fuse)
@@ -250,6 +251,37 @@ def _add_tune(commands: argparse._SubParsersAction) -> None:
     parser.set_defaults(handler=_tune)
 
 
+def _serials(text: str | None) -> list[str] | None:
+    return [serial.strip() for serial in text.split(",") if serial.strip()] if text else None
+
+
+def _camera_host(args: argparse.Namespace) -> int:
+    from cameras.camera_host import run_playback_host  # noqa: PLC0415 - keep `booth --help` fast
+
+    return run_playback_host(Path(args.playback), _serials(args.serials), args.domain, args.fps)
+
+
+def _add_camera_host(commands: argparse._SubParsersAction) -> None:
+    parser = commands.add_parser(
+        "camera-host",
+        help="serve RealSense cameras over DDS: a recording set's, or this host's own",
+        description="Serve cameras as live RealSense devices over librealsense's DDS transport, so `booth serve "
+        "--dds-domain N` (or any librealsense client on domain N) finds them as if plugged in. --playback: a "
+        "recording set's cameras, one position at a time in a loop (the first in sorted order; a line on "
+        "standard input names the next, e.g. h02-c1). --devices: this host's USB cameras (or, with "
+        "--source-dds-domain, the cameras of another DDS domain) at the booth's capture profile. Prints "
+        "`ready` once broadcast and `serving POSITION` once a position is served; SIGTERM disconnects.",
+    )
+    source = parser.add_mutually_exclusive_group(required=True)
+    source.add_argument("--playback", metavar="DIR", help="serve this recording set's cameras")
+    parser.add_argument("--serials", metavar="S1,S2,...", help="serve only these cameras (default: all)")
+    parser.add_argument("--domain", metavar="N", type=int, default=0, help="DDS domain to serve on, 0-232 "
+                        "(default: 0)")
+    parser.add_argument("--fps", metavar="F", type=int, help="frames per second (default: booth.toml [capture] fps, "
+                        "else 30)")
+    parser.set_defaults(handler=_camera_host)
+
+
 def _service_command(run: Callable[[argparse.Namespace], int]) -> Callable[[argparse.Namespace], int]:
     """Report the service layer's errors (settings, store, auth) in one line, like the camera errors."""
 
@@ -277,7 +309,7 @@ def _service_settings(args: argparse.Namespace) -> Settings:
 
 
 def _serve(args: argparse.Namespace) -> int:
-    from service.app import serve_command  # noqa: PLC0415
+    from service.server import serve_command  # noqa: PLC0415
 
     return serve_command(_service_settings(args))
 
@@ -328,7 +360,7 @@ def _add_token(commands: argparse._SubParsersAction) -> None:
 
 
 def _recalibrate(args: argparse.Namespace) -> int:
-    from service.app import recalibrate_command  # noqa: PLC0415
+    from service.server import recalibrate_command  # noqa: PLC0415
 
     return recalibrate_command(_service_settings(args))
 
@@ -348,7 +380,7 @@ def _add_recalibrate(commands: argparse._SubParsersAction) -> None:
 
 
 def _demo(args: argparse.Namespace) -> int:
-    from service.app import demo_command  # noqa: PLC0415
+    from service.server import demo_command  # noqa: PLC0415
 
     return demo_command(Path(args.data))
 
@@ -419,6 +451,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_recalibrate(commands)
     _add_demo(commands)
     _add_backup(commands)
+    _add_camera_host(commands)
     return parser
 
 

@@ -12,6 +12,9 @@ import re
 from importlib import resources
 from pathlib import Path
 
+from fastapi import FastAPI
+from fastapi.staticfiles import StaticFiles
+
 from service.store import ServiceError
 
 PAGE_PACKAGE = "web"
@@ -44,3 +47,9 @@ def operator_page_directory() -> Path:
         raise OperatorPageError(f"the operator page is incomplete: {', '.join(sorted(set(missing)))} missing "
                                 f"from {folder} (reinstall the wheel)")
     return folder
+
+
+def mount_operator_page(app: FastAPI) -> None:
+    """Serve the operator page at ``/`` (mounted last: every route declared before it wins);
+    ``OperatorPageError`` when its files are missing (``operator_page_directory``)."""
+    app.mount("/", StaticFiles(directory=operator_page_directory(), html=True), name="web")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import time
 from pathlib import Path
@@ -27,8 +28,18 @@ from cameras.virtual_booth import (
     render_true_depth_image_m,
     render_true_depth_m,
 )
-from cameras.virtual_booth.layout import face_cosines, smooth_error_field
-from cameras.virtual_booth.render import STEREO_BASELINE_M
+from cameras.virtual_booth.layout import (
+    Curtain,
+    Cylinder,
+    face_cosines,
+    fixed_pattern,
+    gloss_map,
+    planckian_rgb,
+    smooth_error_field,
+    white_balance_gain,
+)
+from cameras.virtual_booth.render import STEREO_BASELINE_M, srgb_decode, srgb_encode
+from cameras.virtual_booth.scenario import ColorEffects, DepthError, Occlusion, Scenario, Walls
 
 SEED = 7
 TRUTH_TOLERANCE_M = 1e-6
@@ -61,7 +72,9 @@ def hard() -> VirtualBooth:
 
 
 def test_bundled_scenarios_load() -> None:
-    assert available_scenarios() == ("hard", "quick", "standard")
+    assert {"hard", "quick", "standard", "depth_shapes"} <= set(available_scenarios())
+    for name in available_scenarios():
+        assert load_scenario(name).name == name
     standard = load_scenario("standard")
     assert (standard.rows, standard.cameras_per_row) == (3, 4)
     assert (standard.depth.width, standard.depth.height, standard.frames_per_position) == (848, 480, 3)
@@ -75,7 +88,7 @@ def test_bundled_scenarios_load() -> None:
 
 
 def test_unknown_scenario_lists_available() -> None:
-    with pytest.raises(ScenarioError, match=r"unknown scenario 'nope'.*hard, quick, standard"):
+    with pytest.raises(ScenarioError, match=r"unknown scenario 'nope'; available: " + ", ".join(available_scenarios())):
         load_scenario("nope")
 
 
@@ -379,3 +392,498 @@ def test_a_moved_camera_moves_alone_with_its_housing() -> None:
     shift = housings[serial].world_from_box[:3, 3] - before[serial].world_from_box[:3, 3]
     assert np.linalg.norm(shift) == pytest.approx(0.01, abs=1e-9)
     assert [p.name for p in moved.positions] == [p.name for p in booth.positions]
+
+
+# --------------------------------------------------------------------------------------------
+# Depth-error shapes
+
+# SHA-256 of the depth and colour images of a few renders made by the renderer before the
+# depth-error shapes and colour effects existed (commit d554358), with numpy 2.4.6 and OpenCV
+# 5.1.0: with every new field off, a booth must render bit-identical to it.
+RENDERS_BEFORE_SHAPES = {
+    "quick": "1c2f8a73649a83c90d77d7b6304be5754db7538177b7efb8a0bb7a403c937f77",
+    "hard": "0ae668056de55a9936d03c8b128e6c143c2356a1454eb252d96a9965acbf2988",
+}
+DIGEST_VERSIONS = ("2.4.6", "5.1.0")
+DIGEST_RENDERS = {
+    "quick": (("213622070101", "213622070203"), ("h01-c1", "h03-c2")),
+    "hard": (("213622070304",), ("h02-c1",)),
+}
+SHAPE_RMS = 0.001
+FIELD_SHAPES = ("tilt_rms", "ripple_rms", "bowl_rms", "pattern_rms")
+FINE_UNITS_M = 0.0001  # 0.1 mm depth units: quantisation far below the shapes' errors
+
+
+def _render_digest(name: str) -> str:
+    booth = build_booth(load_scenario(name), SEED)
+    digest = hashlib.sha256()
+    serials, positions = DIGEST_RENDERS[name]
+    for serial in serials:
+        for position in positions:
+            recording = render_recording(booth, serial, position, np.random.default_rng([SEED, 5]))
+            assert recording.color is not None
+            for image in (*recording.depth.images, *recording.color.images):
+                digest.update(image.tobytes())
+    return digest.hexdigest()
+
+
+@pytest.mark.parametrize("name", sorted(RENDERS_BEFORE_SHAPES))
+def test_every_new_field_off_renders_bit_identical_to_before(name: str) -> None:
+    if (np.__version__, cv2.__version__) != DIGEST_VERSIONS:
+        pytest.skip(f"digests recorded with numpy/OpenCV {DIGEST_VERSIONS}, found {np.__version__}/{cv2.__version__}")
+    assert _render_digest(name) == RENDERS_BEFORE_SHAPES[name]
+
+
+def _faultless(scenario: Scenario, **shapes: float) -> Scenario:
+    """The scenario without noise, holes, flying pixels, scale bias or smooth field, in 0.1 mm
+    units, with only the given depth-error shapes."""
+    noise = dataclasses.replace(
+        scenario.noise, depth_sigma_at_1m_m=0.0, hole_fraction=0.0, flying_pixel_fraction=0.0,
+        smooth_error_rms=0.0, depth_scale_bias_max=0.0,
+    )
+    depth = dataclasses.replace(scenario.depth, depth_units_m=FINE_UNITS_M)
+    return dataclasses.replace(scenario, noise=noise, depth=depth, depth_error=DepthError(**shapes))
+
+
+def _image_grid(width: int, height: int) -> np.ndarray:
+    return np.stack(np.meshgrid(np.arange(width), np.arange(height)), axis=-1).reshape(-1, 2)
+
+
+def test_a_flat_wall_with_a_disparity_offset_has_exactly_the_formula_s_error() -> None:
+    booth = build_booth(_faultless(load_scenario("quick"), disparity_offset_px=0.1), SEED)
+    serial, position = "213622070202", "h02-c1"
+    camera = booth.camera(serial)
+    d = camera.depth_error.disparity_offset_px
+    assert 0.05 <= abs(d) <= 0.1
+    depth_m = render_recording(booth, serial, position, np.random.default_rng(SEED)).frames()[0].depth_m
+    true_m = render_true_depth_image_m(booth, serial, position)
+    wall = _interior(render_surfaces(booth, serial, position) == Material.WALL) & (depth_m > 0)
+    assert wall.sum() > 5000
+    focal_baseline = camera.depth_intrinsics.fx * 0.055
+    expected_m = focal_baseline / (focal_baseline / true_m[wall] + d)
+    # half a 0.1 mm depth unit of rounding, float32 depth
+    assert np.abs(depth_m[wall] - expected_m).max() < FINE_UNITS_M / 2 + 2e-6
+    # the error grows as z^2: at 2 m about four times what it is at 1 m (the wall spans both)
+    error_m = depth_m[wall] - true_m[wall]
+    assert np.abs(error_m).max() > 1e-3
+    np.testing.assert_allclose(error_m, -d * true_m[wall] ** 2 / focal_baseline, rtol=0.02, atol=FINE_UNITS_M)
+
+
+def test_the_d435_has_its_own_baseline_and_serials() -> None:
+    scenario = dataclasses.replace(_faultless(load_scenario("quick"), disparity_offset_px=0.05), camera_model="D435")
+    booth = build_booth(scenario, SEED)
+    camera = booth.cameras[0]
+    assert camera.serial.startswith("72861207") and camera.device.name == "Intel RealSense D435"
+    assert camera.stereo_baseline_m == 0.05
+    assert camera.depth_error.focal_baseline_px_m == pytest.approx(camera.depth_intrinsics.fx * 0.05)
+
+
+@pytest.mark.parametrize("shape", FIELD_SHAPES)
+def test_each_field_has_the_rms_the_scenario_asks_and_zero_mean(shape: str) -> None:
+    booth = build_booth(_faultless(load_scenario("quick"), **{shape: SHAPE_RMS}), SEED)
+    grid = _image_grid(424, 240)
+    drawn = []
+    for camera in booth.cameras:
+        error = camera.depth_error_factor(grid) - 1
+        assert np.sqrt(np.mean(error**2)) == pytest.approx(SHAPE_RMS, rel=1e-9), camera.serial
+        assert abs(error.mean()) < 1e-12
+        drawn.append(error)
+    # a fresh draw per camera: no two cameras share a field
+    assert min(np.abs(a - b).max() for k, a in enumerate(drawn) for b in drawn[k + 1:]) > SHAPE_RMS / 10
+
+
+def test_the_rendered_depth_carries_exactly_the_ground_truth_s_error_model() -> None:
+    shapes = dict(disparity_offset_px=0.08, **dict.fromkeys(FIELD_SHAPES, SHAPE_RMS))
+    scenario = _faultless(load_scenario("quick"), **shapes)
+    scenario = dataclasses.replace(scenario, noise=dataclasses.replace(scenario.noise, smooth_error_rms=SHAPE_RMS,
+                                                                        depth_scale_bias_max=0.003))
+    booth = build_booth(scenario, SEED)
+    serial, position = "213622070303", "h03-c1"
+    camera = booth.camera(serial)
+    depth_m = render_recording(booth, serial, position, np.random.default_rng(SEED)).frames()[0].depth_m
+    true_m = render_true_depth_image_m(booth, serial, position)
+    surface = _interior(render_surfaces(booth, serial, position) >= 0) & (depth_m > 0)
+    rows, cols = np.nonzero(surface)
+    expected_m = camera.recorded_depth_m(true_m[rows, cols], np.column_stack([cols, rows]))
+    assert len(rows) > 20000
+    assert np.abs(depth_m[rows, cols] - expected_m).max() < FINE_UNITS_M / 2 + 5e-6
+    relative = depth_m[rows, cols] / true_m[rows, cols] - 1
+    assert np.std(relative) > 2 * SHAPE_RMS  # five fields and a z^2 disparity error are there
+
+
+def test_the_fields_have_their_shapes() -> None:
+    width, height = 424, 240
+    grid = _image_grid(width, height)
+    columns, rows = grid[:, 0].astype(np.float64), grid[:, 1].astype(np.float64)
+    design_plane = np.column_stack([np.ones(len(grid)), columns, rows])
+    for seed in range(3):
+        booth = build_booth(_faultless(load_scenario("quick"), tilt_rms=SHAPE_RMS), seed)
+        tilt = booth.cameras[0].depth_error_factor(grid) - 1
+        plane_residual = tilt - design_plane @ np.linalg.lstsq(design_plane, tilt, rcond=None)[0]
+        assert np.abs(plane_residual).max() < 1e-12
+        booth = build_booth(_faultless(load_scenario("quick"), bowl_rms=SHAPE_RMS), seed)
+        camera = booth.cameras[0]
+        bowl = camera.depth_error_factor(grid) - 1
+        # quadratic and rotationally symmetric: a + b u + c v + e (u^2 + v^2), centred near the principal point
+        design = np.column_stack([design_plane, columns**2 + rows**2])
+        a, b, c, e = np.linalg.lstsq(design, bowl, rcond=None)[0]
+        assert np.abs(bowl - design @ [a, b, c, e]).max() < 1e-9
+        centre = np.array([-b, -c]) / (2 * e)
+        intrinsics = camera.depth_intrinsics
+        assert np.linalg.norm(centre - [intrinsics.ppx, intrinsics.ppy]) <= 0.25 * width + 1e-6
+        booth = build_booth(_faultless(load_scenario("quick"), ripple_rms=SHAPE_RMS), seed)
+        ripple = (booth.cameras[0].depth_error_factor(grid) - 1).reshape(height, width)
+        spectrum = np.abs(np.fft.fft2(ripple * np.outer(np.hanning(height), np.hanning(width))))
+        k_v, k_u = np.unravel_index(np.argmax(spectrum), spectrum.shape)
+        cycles_u = min(k_u, width - k_u)  # cycles across the width and the height at the peak
+        cycles_v = min(k_v, height - k_v)
+        assert 1.5 <= cycles_u + cycles_v <= 5.5  # 2-4 cycles along the ripple (FFT bins of one cycle)
+
+
+def test_the_fixed_pattern_has_blobs_of_the_asked_size() -> None:
+    pattern = fixed_pattern(3, 15.0, 424, 240)
+    assert abs(pattern.mean()) < 1e-12 and np.sqrt(np.mean(pattern**2)) == pytest.approx(1.0)
+    # autocorrelation along rows: full width at half maximum = 15 px
+    spectrum = np.fft.rfft(pattern, n=2 * pattern.shape[1], axis=1)
+    correlation = np.fft.irfft(np.abs(spectrum) ** 2, axis=1).mean(axis=0)[:40]
+    correlation /= correlation[0]
+    half_width_px = np.interp(0.5, correlation[::-1], np.arange(40)[::-1])
+    assert 2 * half_width_px == pytest.approx(15.0, rel=0.15)
+    assert fixed_pattern(3, 15.0, 424, 240) is pattern and not np.array_equal(fixed_pattern(4, 15.0, 424, 240), pattern)
+
+
+def test_a_shape_switched_on_leaves_every_other_draw_alone() -> None:
+    quick = load_scenario("quick")
+    plain = build_booth(quick, SEED)
+    tilt = build_booth(dataclasses.replace(quick, depth_error=DepthError(tilt_rms=SHAPE_RMS)), SEED)
+    everything = build_booth(dataclasses.replace(quick, depth_error=DepthError(
+        disparity_offset_px=0.08, tilt_rms=SHAPE_RMS, ripple_rms=SHAPE_RMS, bowl_rms=SHAPE_RMS, pattern_rms=SHAPE_RMS,
+    )), SEED)
+    for before, with_tilt, with_all in zip(plain.cameras, tilt.cameras, everything.cameras, strict=True):
+        assert np.array_equal(before.world_from_depth, with_all.world_from_depth)
+        assert before.smooth_error_coeffs == with_all.smooth_error_coeffs
+        assert before.depth_scale_bias == with_all.depth_scale_bias
+        assert with_tilt.depth_error.tilt_per_px == with_all.depth_error.tilt_per_px != (0.0, 0.0)
+    cube_poses = [[p.world_from_cube.tolist() for p in booth.positions] for booth in (plain, everything)]
+    assert cube_poses[0] == cube_poses[1]
+
+
+def test_ground_truth_describes_each_camera_s_depth_error() -> None:
+    scenario = dataclasses.replace(load_scenario("quick"), depth_error=DepthError(disparity_offset_px=0.05,
+                                                                                 pattern_rms=SHAPE_RMS))
+    booth = build_booth(scenario, SEED)
+    truth = json.loads(json.dumps(booth.ground_truth()))
+    for camera in booth.cameras:
+        described = truth["depth_error"]["cameras"][camera.serial]
+        assert described["disparity_offset_px"] == camera.depth_error.disparity_offset_px != 0
+        assert described["pattern_seed"] == camera.depth_error.pattern_seed
+        assert truth["depth_error"]["stereo_baseline_m"][camera.serial] == 0.055
+
+
+@pytest.mark.parametrize(("text", "message"), [
+    ("[depth_error]\ntilt_rms = -0.001\n", r"field 'depth_error\.tilt_rms': must be >= 0"),
+    ("[depth_error]\nripple_cycles = [4.0, 2.0]\n", r"field 'depth_error\.ripple_cycles': must be \(min, max\)"),
+    ("[depth_error]\nbowl = 0.001\n", r"field 'depth_error\.bowl': unknown field"),
+    ('camera_model = "D455"\n', r"field 'camera_model'"),
+])
+def test_bad_depth_error_fields_are_named(tmp_path: Path, text: str, message: str) -> None:
+    path = _write(tmp_path, "shapes.toml", 'base = "quick"\n' + text)
+    with pytest.raises(ScenarioError, match=message):
+        load_scenario(path)
+
+
+def test_the_shipped_all_shapes_scenario_switches_every_shape_on() -> None:
+    scenario = load_scenario("depth_shapes")
+    shapes = scenario.depth_error
+    assert shapes.disparity_offset_px == 0.08 and scenario.noise.smooth_error_rms == SHAPE_RMS
+    assert all(getattr(shapes, name) == SHAPE_RMS for name in FIELD_SHAPES)
+    assert dataclasses.replace(scenario, depth_error=DepthError(), name="standard",
+                               description=load_scenario("standard").description) == load_scenario("standard")
+
+
+# --------------------------------------------------------------------------------------------
+# Colour effects
+
+
+def _clean_colour(scenario: Scenario, **effects: object) -> Scenario:
+    """The scenario without colour noise or per-camera gains, with only the given colour effects."""
+    noise = dataclasses.replace(scenario.noise, color_sigma=0.0, color_gain_max=0.0)
+    return dataclasses.replace(scenario, noise=noise, color_effects=ColorEffects(**effects))  # type: ignore[arg-type]
+
+
+def _colour_and_labels(booth: VirtualBooth, serial: str, position: str) -> tuple[np.ndarray, np.ndarray]:
+    recording = render_recording(booth, serial, position, np.random.default_rng(SEED))
+    assert recording.color is not None
+    return recording.color.images[0].astype(np.float64), render_surfaces(booth, serial, position, stream="color")
+
+
+def test_srgb_curve() -> None:
+    assert float(srgb_encode(np.float64(0.5))) == pytest.approx(0.7354, abs=1e-4)
+    assert float(srgb_encode(np.float64(0.0031308))) == pytest.approx(0.04045, abs=1e-5)
+    assert float(srgb_encode(np.float64(1.0))) == pytest.approx(1.0)
+    levels = np.linspace(0, 1, 1001)
+    np.testing.assert_allclose(srgb_decode(srgb_encode(levels)), levels, atol=1e-12)
+
+
+def test_gamma_encodes_the_linear_image() -> None:
+    quick = load_scenario("quick")
+    serial, position = "213622070102", "h02-c1"
+    linear, labels = _colour_and_labels(build_booth(_clean_colour(quick), SEED), serial, position)
+    encoded, _ = _colour_and_labels(build_booth(_clean_colour(quick, srgb_gamma=True), SEED), serial, position)
+    lit = linear > 0.05 * 255  # where the curve's slope (at most 2.5 here) keeps rounding small
+    expected = 255 * srgb_encode(linear[lit] / 255)
+    assert lit.mean() > 0.5
+    assert np.abs(encoded[lit] - expected).max() <= 2.0
+    assert np.median(encoded[lit] - linear[lit]) > 20  # mid tones come out much brighter
+    assert (labels >= 0).all()
+
+
+def test_white_balance_casts_grey_with_the_planckian_gains() -> None:
+    scenario = _clean_colour(load_scenario("quick"), white_balance_mired=40.0, light_cct_k=4000.0)
+    booth = build_booth(scenario, SEED)
+    mireds = [c.white_balance_mired for c in booth.cameras]
+    assert max(abs(m) for m in mireds) <= 40 and len(set(mireds)) == len(mireds) and min(mireds) < 0 < max(mireds)
+    for camera in booth.cameras[:3]:
+        image, labels = _colour_and_labels(booth, camera.serial, "h01-c1")
+        wall = _interior(labels == Material.WALL) & (image.max(axis=-1) < 250)
+        ratios = image[wall].sum(axis=0) / image[wall, 1].sum()
+        neutral = np.array(ALBEDO_WALL) / ALBEDO_WALL[1]
+        np.testing.assert_allclose(ratios, neutral * camera.white_balance_gain, rtol=0.01)
+    # a camera that took the light for warmer than it is boosts blue: a cool cast, and the reverse
+    warm_guess = white_balance_gain(4000.0, 3500.0)
+    cool_guess = white_balance_gain(4000.0, 4500.0)
+    assert warm_guess[2] > 1 > warm_guess[0] and cool_guess[0] > 1 > cool_guess[2]
+    assert white_balance_gain(5000.0, 5000.0) == (1.0, 1.0, 1.0)
+    # the locus runs from red to blue as the temperature rises
+    assert planckian_rgb(2700.0)[0] > planckian_rgb(4000.0)[0] > planckian_rgb(6500.0)[0]
+    assert planckian_rgb(2700.0)[2] < planckian_rgb(4000.0)[2] < planckian_rgb(6500.0)[2]
+
+
+ALBEDO_WALL = (0.84, 0.84, 0.82)  # the renderer's wall reflectance (linear)
+
+
+def test_auto_exposure_meters_the_median_to_its_target() -> None:
+    scenario = _clean_colour(load_scenario("quick"), srgb_gamma=True, auto_exposure=True, exposure_target=0.45)
+    booth = build_booth(scenario, SEED)
+    fixed = build_booth(_clean_colour(load_scenario("quick"), srgb_gamma=True), SEED)
+    exposures = []
+    for camera in booth.cameras[::3]:
+        image, _ = _colour_and_labels(booth, camera.serial, "h03-c1")
+        luminance = srgb_decode(image / 255) @ np.array([0.2126, 0.7152, 0.0722])
+        assert float(srgb_encode(np.median(luminance))) == pytest.approx(0.45, abs=0.01)
+        unexposed, _ = _colour_and_labels(fixed, camera.serial, "h03-c1")
+        exposures.append(np.median(srgb_decode(image / 255)) / np.median(srgb_decode(unexposed / 255)))
+    assert max(exposures) / min(exposures) > 1.05  # each camera meters its own view
+
+
+def test_highlights_brighten_only_the_cube_mostly_in_its_shiny_spots() -> None:
+    quick = load_scenario("quick")
+    matte = build_booth(_clean_colour(quick, srgb_gamma=True), SEED)
+    spotted = build_booth(_clean_colour(quick, srgb_gamma=True, specular_strength=4.0), SEED)
+    unspotted = build_booth(_clean_colour(quick, srgb_gamma=True, specular_strength=4.0, gloss_spot_fraction=0.0), SEED)
+    brightest, washed, brightest_unspotted = [], [], []
+    for camera in matte.cameras:
+        before, labels = _colour_and_labels(matte, camera.serial, "h01-c1")
+        after, _ = _colour_and_labels(spotted, camera.serial, "h01-c1")
+        cube = labels == Material.CUBE
+        assert np.array_equal(before[~cube], after[~cube])
+        gain = (after - before).max(axis=-1)[cube]
+        assert (gain >= 0).all()
+        brightest.append(gain.max())
+        washed.append(np.mean(gain > 30))
+        brightest_unspotted.append((_colour_and_labels(unspotted, camera.serial, "h01-c1")[0] - before).max())
+    assert max(brightest) > 80
+    assert max(brightest_unspotted) < max(brightest) / 3  # the matte paint a tenth as glossy: a faint sheen
+    assert max(washed) > 2 * min(washed)  # angle dependent: how much of the cube catches a light varies by view
+    gloss = gloss_map(0.25)
+    assert gloss.shape == (6, 64, 64) and np.mean(gloss == 1.0) == pytest.approx(0.25, abs=0.01)
+    assert set(np.unique(gloss)) == {0.1, 1.0}
+
+
+def test_the_cube_can_be_another_green() -> None:
+    quick = load_scenario("quick")
+    serial, position = "213622070102", "h03-c2"
+    image, labels = _colour_and_labels(build_booth(_clean_colour(quick, cube_albedo=(0.05, 0.40, 0.30)), SEED),
+                                       serial, position)
+    hsv = cv2.cvtColor(image.astype(np.uint8), cv2.COLOR_RGB2HSV)
+    cube = _interior(labels == Material.CUBE)
+    hue_deg = 60 * (2 + (0.30 - 0.05) / (0.40 - 0.05))  # the albedo's own hue (G largest): 163 deg
+    assert np.median(hsv[cube][:, 0]) == pytest.approx(hue_deg / 2, abs=1)  # OpenCV: half degrees
+
+
+def test_the_shipped_colour_scenario_switches_every_effect_on() -> None:
+    effects = load_scenario("colour_realism").color_effects
+    assert effects.srgb_gamma and effects.auto_exposure and effects.white_balance_mired > 0
+    assert effects.specular_strength > 0 and effects.any and not ColorEffects().any
+
+
+@pytest.mark.parametrize(("text", "message"), [
+    ("[color_effects]\ncube_albedo = [0.1, 1.2, 0.1]\n", r"field 'color_effects\.cube_albedo': each channel"),
+    ("[color_effects]\nexposure_target = 1.5\n", r"field 'color_effects\.exposure_target': must be < 1"),
+    ("[color_effects]\ngamma = true\n", r"field 'color_effects\.gamma': unknown field"),
+])
+def test_bad_colour_fields_are_named(tmp_path: Path, text: str, message: str) -> None:
+    path = _write(tmp_path, "colour.toml", 'base = "quick"\n' + text)
+    with pytest.raises(ScenarioError, match=message):
+        load_scenario(path)
+
+
+# --------------------------------------------------------------------------------------------
+# Layout and scene variations
+
+
+def _world_points(booth: VirtualBooth, serial: str, position: str) -> tuple[np.ndarray, np.ndarray]:
+    """Every depth pixel's true surface point (N, 3) world metres and its material (N,)."""
+    camera = booth.camera(serial)
+    depth_m = render_true_depth_image_m(booth, serial, position)
+    labels = render_surfaces(booth, serial, position)
+    rows, cols = np.nonzero(np.isfinite(depth_m))
+    points = deproject(camera.depth_intrinsics, np.column_stack([cols, rows]).astype(np.float64), depth_m[rows, cols])
+    return apply_transform(camera.world_from_depth, points), labels[rows, cols]
+
+
+def test_landscape_cameras_have_image_rows_running_down() -> None:
+    booth = build_booth(dataclasses.replace(load_scenario("quick"), orientation="landscape"), SEED)
+    tilt = np.sin(np.radians(booth.scenario.perturbation.angle_deg))
+    for camera in booth.cameras:
+        pose = check_transform(camera.world_from_depth)
+        assert pose[2, 1] < -0.5 and abs(pose[2, 0]) < tilt  # rows run down the world, columns stay level
+
+
+def test_the_partial_view_booth_s_middle_row_sees_three_faces_at_few_positions() -> None:
+    booth = build_booth(load_scenario("partial_views"), SEED)
+    views = booth.ground_truth()["three_face_views"]
+    counts = {c.serial: sum(c.serial in seen for seen in views.values()) for c in booth.cameras}
+    positions = len(booth.positions)
+    for camera in booth.cameras:
+        if camera.row == 2:
+            assert 1 <= counts[camera.serial] <= positions / 3, counts
+        else:
+            assert counts[camera.serial] >= 0.8 * positions, counts
+    middle = booth.scenario.row_heights_m[1]
+    assert any(abs(height - middle) < 0.01 for height in booth.scenario.cube.heights_m)
+
+
+def _curtain_booth(**walls: object) -> VirtualBooth:
+    return build_booth(dataclasses.replace(load_scenario("quick"), walls=Walls(**walls)), SEED)  # type: ignore[arg-type]
+
+
+def test_a_curtain_is_folded_cloth_where_the_wall_was() -> None:
+    booth = _curtain_booth(curtain_sides=("-y",), curtain_fold_depth_m=0.05, curtain_fold_width_m=0.2)
+    (curtain,) = [p for p in booth.static_scene if isinstance(p, Curtain)]
+    cloth = []
+    for camera in booth.cameras:
+        points, materials = _world_points(booth, camera.serial, "h01-c1")
+        cloth.append(points[materials == Material.CURTAIN])
+    points = np.concatenate(cloth)
+    assert len(points) > 20000
+    local = apply_transform(invert_transform(curtain.world_from_curtain), points)
+    np.testing.assert_allclose(local[:, 0], curtain.offset_m(local[:, 1]), atol=2e-5)  # on the cloth
+    assert np.ptp(local[:, 0]) == pytest.approx(0.05, abs=0.002)  # 5 cm folds, peak to peak
+    normal = np.linalg.svd(points - points.mean(axis=0), full_matrices=False)[2][2]
+    assert abs(normal[1]) > 0.999  # hangs along the -y wall, a few cm in front of it
+    flatness_m = np.sqrt(np.mean(((points - points.mean(axis=0)) @ normal) ** 2))
+    assert flatness_m == pytest.approx(0.025 / np.sqrt(2), rel=0.15)  # far from a plane: a sine's RMS
+    wall_y = -(booth.scenario.booth_size_m[1] / 2 + 0.12)
+    assert wall_y + 0.06 - 1e-5 < points[:, 1].min() and points[:, 1].max() < wall_y + 0.06 + 0.05 + 1e-5
+
+
+def test_an_open_side_shows_the_room_beyond() -> None:
+    closed = _curtain_booth()
+    opened = _curtain_booth(open_sides=("+x",), open_side_distance_m=3.0)
+    wall_x, wall_y = np.asarray(closed.scenario.booth_size_m) / 2 + 0.12
+    furniture = far = 0
+    for camera in opened.cameras:
+        points, materials = _world_points(opened, camera.serial, "h02-c1")
+        walls = points[materials == Material.WALL]
+        walls = walls[np.abs(walls[:, 1]) < wall_y - 0.01]  # not the side walls, which go on into the room
+        assert not np.any(np.abs(walls[:, 0] - wall_x) < 0.01)  # no wall where the +x wall was
+        far += int(np.sum(points[:, 0] > wall_x + 0.05))  # the room's floor, walls, ceiling and furniture
+        furniture += int(np.sum(materials == Material.FURNITURE))
+    assert far > 10000 and furniture > 500
+    closed_walls = _world_points(closed, "213622070101", "h02-c1")
+    assert np.any(np.abs(closed_walls[0][closed_walls[1] == Material.WALL][:, 0] - wall_x) < 0.01)
+
+
+def test_a_person_beside_the_cube_hides_it_from_some_cameras() -> None:
+    quick = load_scenario("quick")
+    plain = build_booth(quick, SEED)
+    crowded = build_booth(dataclasses.replace(quick, occlusion=Occlusion(person=True)), SEED)
+    hidden_somewhere = 0
+    for before, position in zip(plain.positions, crowded.positions, strict=True):
+        assert position.person_pose is not None and before.person_pose is None
+        x, y, yaw = position.person_pose
+        offset = np.array([x, y]) - position.world_from_cube[:2, 3]
+        assert 0.5 - 1e-9 <= np.linalg.norm(offset) <= 0.65 + 1e-9 or abs(x) > 0.6 or abs(y) > 0.5  # (walls clip)
+        assert np.linalg.norm(offset) > 0.45
+        assert np.dot([np.cos(yaw), np.sin(yaw)], -offset) == pytest.approx(np.linalg.norm(offset))  # faces it
+        lost = []
+        for camera in plain.cameras[::2]:
+            cube_before = np.sum(render_surfaces(plain, camera.serial, before.name) == Material.CUBE)
+            cube_after = np.sum(render_surfaces(crowded, camera.serial, position.name) == Material.CUBE)
+            assert cube_after <= cube_before
+            lost.append(cube_before - cube_after)
+        hidden_somewhere += max(lost) > 100
+    assert hidden_somewhere >= 2
+    truth = crowded.ground_truth()["scene"]["person_pose"]
+    assert set(truth) == {p.name for p in crowded.positions}
+
+
+def test_stands_near_the_cube_are_fixed_thin_rods() -> None:
+    scenario = dataclasses.replace(load_scenario("quick"), occlusion=Occlusion(rods=2, rod_distance_m=(0.25, 0.4)))
+    booth = build_booth(scenario, SEED)
+    stands = [p for p in booth.static_scene if isinstance(p, Cylinder) and p.material is Material.OCCLUDER]
+    assert len(stands) == 2
+    for stand in stands:
+        assert 0.25 <= np.linalg.norm(stand.start_m[:2]) <= 0.4 and stand.radius_m == 0.015
+
+
+def test_the_shipped_scene_scenarios() -> None:
+    curtain_open = load_scenario("curtain_open")
+    assert curtain_open.walls.curtain_sides == ("-y",) and curtain_open.walls.open_sides == ("+x",)
+    other = load_scenario("other_booth")
+    assert (other.camera_model, other.orientation, other.occlusion.person) == ("D435", "landscape", True)
+    assert other.depth_error == load_scenario("depth_shapes").depth_error and other.color_effects.any
+
+
+@pytest.mark.parametrize(("text", "message"), [
+    ('[walls]\ncurtain_sides = ["-y", "-y"]\n', r"field 'walls\.curtain_sides': names a side twice"),
+    ('[walls]\nopen_sides = ["north"]\n', r"field 'walls\.open_sides\[0\]'"),
+    ("[occlusion]\nperson_distance_m = [0.2, 0.5]\n", r"field 'occlusion\.person_distance_m': min must be >= 0\.45"),
+    ('orientation = "sideways"\n', r"field 'orientation'"),
+])
+def test_bad_scene_fields_are_named(tmp_path: Path, text: str, message: str) -> None:
+    path = _write(tmp_path, "scene.toml", 'base = "quick"\n' + text)
+    with pytest.raises(ScenarioError, match=message):
+        load_scenario(path)
+
+
+# --------------------------------------------------------------------------------------------
+# The robustness matrix's rows (bench/test_robustness.py)
+
+
+@pytest.mark.parametrize("size", ["full", "quick"])
+def test_every_robustness_row_is_a_valid_scenario_with_its_shape_alone(tmp_path: Path, size: str) -> None:
+    from bench.test_robustness import ROWS, SHAPE_FIELDS, row_scenario  # noqa: PLC0415
+
+    shapes = load_scenario("depth_shapes").depth_error
+    for base, shape in ROWS:
+        path = tmp_path / f"{base}-{shape}-{size}.json"
+        path.write_text(json.dumps(row_scenario(base, shape, size)), encoding="utf-8")
+        scenario = load_scenario(path)
+        reference = load_scenario(base)
+        assert scenario.rows == reference.rows and scenario.row_heights_m == reference.row_heights_m
+        assert (scenario.depth.width == 424) is (size == "quick")
+        on = {f.name for f in dataclasses.fields(DepthError) if getattr(scenario.depth_error, f.name) != getattr(
+            DepthError(), f.name)}
+        if shape in SHAPE_FIELDS:
+            assert scenario.noise.smooth_error_rms == 0.0
+            assert on and on <= set(SHAPE_FIELDS[shape]) and SHAPE_FIELDS[shape][0] in on
+            amplitude = SHAPE_FIELDS[shape][0]
+            scale = 0.5 if size == "quick" and amplitude == "disparity_offset_px" else 1.0
+            assert getattr(scenario.depth_error, amplitude) == pytest.approx(scale * getattr(shapes, amplitude))
+        elif shape == "own":
+            assert scenario.depth_error == DepthError() and scenario.noise == dataclasses.replace(
+                reference.noise, hole_blob_px=scenario.noise.hole_blob_px)
+        elif shape in ("all", "as_shipped"):
+            assert on >= {"disparity_offset_px", "tilt_rms", "ripple_rms", "bowl_rms", "pattern_rms"}
