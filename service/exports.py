@@ -5,11 +5,13 @@ depth-correction map: one factor per depth pixel)."""
 
 from __future__ import annotations
 
+import io
 import json
 import os
 import shutil
 import tempfile
 import uuid
+import zipfile
 from collections.abc import Callable, Iterable, Mapping
 from pathlib import Path
 from typing import Any
@@ -223,3 +225,30 @@ def write_open3d_export(document: ExtrinsicsDocument, poses: Mapping[str, np.nda
     finally:
         shutil.rmtree(staging, ignore_errors=True)
     return manifest
+
+
+def open3d_zip(document: ExtrinsicsDocument, poses: Mapping[str, np.ndarray], frame: str, name: str) -> bytes:
+    """The Open3D export (``write_open3d_export``) as a zip archive whose files lie in folder ``name``."""
+    with tempfile.TemporaryDirectory() as scratch:
+        folder = Path(scratch) / name
+        write_open3d_export(document, poses, frame, folder)
+        buffer = io.BytesIO()
+        with zipfile.ZipFile(buffer, "w", zipfile.ZIP_DEFLATED) as archive:
+            for path in sorted(folder.iterdir()):
+                archive.write(path, f"{name}/{path.name}")
+    return buffer.getvalue()
+
+
+def ply_bytes(points: np.ndarray, colors: np.ndarray) -> bytes:
+    """A coloured point cloud as binary little-endian PLY, in memory (a scan of the booth is private:
+    it is sent, never written to disk): ``points`` (N, 3) metres as float32, ``colors`` (N, 3) 0-1."""
+    vertices = np.empty(len(points), dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"),
+                                            ("red", "u1"), ("green", "u1"), ("blue", "u1")])
+    for axis, name in enumerate("xyz"):
+        vertices[name] = points[:, axis]
+    for channel, name in enumerate(("red", "green", "blue")):
+        vertices[name] = np.clip(np.rint(colors[:, channel] * 255), 0, 255)
+    header = ("ply\nformat binary_little_endian 1.0\ncomment booth calibration scan, metres\n"
+              f"element vertex {len(points)}\nproperty float x\nproperty float y\nproperty float z\n"
+              "property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n")
+    return header.encode("ascii") + vertices.tobytes()

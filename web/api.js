@@ -132,3 +132,23 @@ const RANK = { reader: 0, operator: 1, admin: 2 };
 export function allows(role, needed) {
   return (RANK[role] ?? -1) >= RANK[needed];
 }
+
+/**
+ * Download a route's answer as a file: fetched with the bearer header (never a token in the URL)
+ * and `cache: "no-store"`, handed to the browser as a Blob, the blob: URL revoked right after.
+ */
+export async function downloadFile(path, filename) {
+  const response = await send(path);
+  const url = URL.createObjectURL(await response.blob());
+  const link = document.createElement("a");
+  link.href = url;
+  link.download = filename;
+  link.hidden = true;
+  document.body.append(link);
+  try {
+    link.click();
+  } finally {
+    link.remove();
+    setTimeout(() => URL.revokeObjectURL(url), 0);
+  }
+}

@@ -3,6 +3,7 @@
 
 import { ApiError, api, post } from "./api.js";
 import { announce, fmt, h, replace, when } from "./dom.js";
+import { DownloadsSection } from "./downloads.js";
 
 const QUALITY_VERSIONS = 20; // the newest versions whose documents are read for the quality column
 
@@ -93,6 +94,7 @@ export class HistoryPanel {
       this.message ? h("p", { class: "message", id: "history-message" }, this.message) : null,
       this.error ? h("p", { class: "error", role: "alert" }, this.error) : null,
       this.renderVersions(),
+      this.renderDownloads(),
       this.renderDiff(),
       this.renderNightly());
   }
@@ -123,6 +125,25 @@ export class HistoryPanel {
               ? h("button", { type: "button", class: "button-quiet", "data-activate": v.version,
                 onclick: () => this.activate(v.version) }, `Activate v${v.version}`)
               : null))))))));
+  }
+
+  renderDownloads() {
+    const current = this.versions.find((v) => v.current) || this.versions[0];
+    if (!current) return null;
+    this.downloads ??= new DownloadsSection(this.app.canOperate, (message, error) => {
+      this.message = message;
+      this.error = error;
+      this.render();
+    });
+    this.downloadVersion ??= current.version;
+    const chooser = h("select", { id: "downloads-version", onchange: (e) => {
+      this.downloadVersion = Number(e.target.value);
+      this.render();
+    } }, this.versions.map((v) => h("option", { value: v.version, selected: v.version === this.downloadVersion },
+      `v${v.version}${v.current ? " (in use)" : ""}`)));
+    return h("div", { class: "downloads" },
+      h("span", { class: "field" }, h("label", { for: "downloads-version" }, "Version"), chooser),
+      this.downloads.render(this.downloadVersion));
   }
 
   renderDiff() {

@@ -7,6 +7,7 @@ from service.routes import (
     calibrations,
     cameras,
     events,
+    exports,
     extrinsics,
     health,
     jobs,
@@ -15,5 +16,5 @@ from service.routes import (
     tokens,
 )
 
-ROUTERS = tuple(module.router for module in (extrinsics, health, tokens, booth, cameras, sessions, jobs,
+ROUTERS = tuple(module.router for module in (exports, extrinsics, health, tokens, booth, cameras, sessions, jobs,
                                               calibrations, events, nightly))
