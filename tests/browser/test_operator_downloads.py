@@ -21,9 +21,11 @@ from tests.browser.conftest import PageLog, Service
 from tests.browser.test_operator_page import captures_of, sign_in
 
 DOWNLOAD_TIMEOUT_MS = 180_000  # a scan reads and fuses 12 recordings in the service
-JOB_TIMEOUT_S = 300.0
+JOB_TIMEOUT_S = 600.0
 POLL_S = 0.5
 CAMERAS = 12
+# alone, the module first captures a session and calibrates it: minutes on a loaded machine
+pytestmark = pytest.mark.timeout(900)
 
 
 def a_version(service: Service) -> int:
