@@ -116,7 +116,7 @@ def _merge(base: dict[str, Any], override: Mapping[str, Any]) -> dict[str, Any]:
 def row_scenario(base: str, shape: str, size: str) -> dict[str, Any]:
     """The scenario (a dict for a .json file) of one matrix row at ``size`` "full" or "quick"."""
     shapes = _shipped("depth_shapes")
-    scenario: dict[str, Any] = {"base": base, "name": f"{base}-{shape}"}
+    scenario: dict[str, Any] = {"base": base, "name": f"{base}-{shape}" + ("-quick" if size == "quick" else "")}
     if shape == "all":
         scenario |= {"noise": {"smooth_error_rms": shapes["noise"]["smooth_error_rms"]},
                      "depth_error": dict(shapes["depth_error"])}
