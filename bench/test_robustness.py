@@ -26,7 +26,9 @@ booth at 424 x 240, one frame, 2 captures per height: a few minutes) with ``-k
 quick-standard-tilt``. Set ``BENCH_SETS_DIR`` to keep rendered sets and their feature extraction
 (``<serial>.features.npz``, keyed by the extraction code) between runs; a set is rendered again
 when its scenario or the renderer's code changes. With kept features the time ratio is the one
-measured when they were made (``time.fresh`` false); ``ROBUSTNESS_FRESH=1`` extracts again.
+measured when they were made (``time.fresh`` false); ``ROBUSTNESS_FRESH=1`` extracts again. A
+full-size set takes about 1.6 GB (a quick one 0.1 GB): without ``BENCH_SETS_DIR``, or with
+``ROBUSTNESS_KEEP_FULL=0``, each full-size set is removed once its row is measured.
 Results: ``bench/results/robustness_<size>.json`` (a row run alone replaces its entry) and
 ``bench/results/robustness.md``.
 """
@@ -37,6 +39,7 @@ import datetime
 import hashlib
 import json
 import os
+import shutil
 import time
 import tomllib
 from collections.abc import Mapping, Sequence
@@ -63,6 +66,7 @@ pytestmark = pytest.mark.bench
 
 SEEDS_ENV = "ROBUSTNESS_SEEDS"
 FRESH_ENV = "ROBUSTNESS_FRESH"
+KEEP_FULL_ENV = "ROBUSTNESS_KEEP_FULL"  # "0": remove a full-size set (about 1.6 GB) once its row is measured
 MATRIX_SEEDS = (9001,)
 WORKERS = 2
 BASES = ("standard", "hard", "partial_views")
@@ -399,7 +403,10 @@ def _cases() -> list[Any]:
 
 @pytest.mark.parametrize(("base", "shape", "size", "seed"), _cases())
 def test_robustness(base: str, shape: str, size: str, seed: int, sets_folder: Path) -> None:
+    keep = os.environ.get(REUSE_SETS_ENV) and os.environ.get(KEEP_FULL_ENV, "1") != "0"
     row = measure_row(base, shape, size, seed, sets_folder)
+    if size == "full" and not keep:
+        shutil.rmtree(sets_folder / row["set"])
     store_row(row)
     write_table()
     default, rigid = row["methods"]["default"], row["methods"]["global rigid+scale"]
