@@ -98,6 +98,7 @@ HARD_TARGET = (0.2, 2.5)
 NOT_WORSE_SLACK = 1.05  # the default within 5 % of rigid + scale counts as not worse
 TIME_RATIO_TARGET = 1.5
 TIMING_FILE = "robustness_timing.json"
+ROW_TIMEOUT_S = 3 * 3600  # a full-size row renders ~300 recordings and calibrates them, on a loaded machine
 RENDERER_SOURCES = ("layout.py", "render.py", "scenario.py")
 
 
@@ -401,6 +402,7 @@ def _cases() -> list[Any]:
     ]
 
 
+@pytest.mark.timeout(ROW_TIMEOUT_S)
 @pytest.mark.parametrize(("base", "shape", "size", "seed"), _cases())
 def test_robustness(base: str, shape: str, size: str, seed: int, sets_folder: Path) -> None:
     keep = os.environ.get(REUSE_SETS_ENV) and os.environ.get(KEEP_FULL_ENV, "1") != "0"
