@@ -18,6 +18,7 @@ client then sees a connected camera whose frames time out, never another positio
 
 from __future__ import annotations
 
+import dataclasses
 import signal
 import sys
 import threading
@@ -27,11 +28,13 @@ from pathlib import Path
 from types import FrameType
 from typing import Any, TextIO
 
+from cameras.booth_config import load_booth_config
+from cameras.camera_host_devices import DeviceHost
 from cameras.camera_host_playback import PlaybackPublisher, Position, PositionFrames, PositionLibrary
 from cameras.camera_host_server import DdsCameraServer, ServedFrame, pyrealdds
 from cameras.dds import DdsError, check_domain, serving_host_name
 from cameras.errors import CameraError, RecordingError
-from cameras.interface import capture_settings
+from cameras.interface import StreamProfile, capture_settings
 from cameras.isolation import IsolatedPool
 from cameras.recording_set import open_recording_set
 
@@ -245,4 +248,39 @@ def run_playback_host(root: Path, serials: Sequence[str] | None = None, domain: 
         if host is not None:
             host.stop()
         pool.shutdown(wait=False)
+        stop.restore()
+
+
+def device_profile(booth: Path | None, fps: int | None) -> StreamProfile:
+    """The profile a device host streams: ``booth``'s ``[capture]`` (or the defaults), at ``fps`` if given."""
+    profile = capture_settings(load_booth_config(booth)).profile if booth is not None else StreamProfile()
+    return dataclasses.replace(profile, fps=check_fps(fps)) if fps is not None else profile
+
+
+def run_device_host(serials: Sequence[str] | None = None, domain: int = DEFAULT_DOMAIN, booth: Path | None = None,
+                    fps: int | None = None, source_domain: int | None = None,
+                    output: HostOutput | None = None) -> int:
+    """Run ``booth camera-host --devices`` until SIGTERM or SIGINT: this host's USB cameras (or, with
+    ``source_domain``, the cameras DDS domain ``source_domain`` lists) served on ``domain`` at the profile of
+    ``booth`` (a booth.toml; default 848x480 at 30 fps). Cameras that leave are disconnected and cameras
+    that (re)appear are served, while the host runs. Raises a CameraError naming the domain, file or
+    cameras when nothing can be served."""
+    output = output or HostOutput()
+    profile = device_profile(booth, fps)
+    domain = check_domain(domain, "--domain")
+    stop = StopSignal.install()
+    participant = Participant(domain, "devices")
+    host = DeviceHost(serials, participant.handle, profile, source_domain, output.warn, domain)
+    try:
+        servers = host.open_all(host.wait_for_cameras())
+        broadcast_all(servers)
+        output.say("ready")
+        supervisor = threading.Thread(target=host.supervise, args=(stop.event,), name="camera-host-supervisor",
+                                      daemon=True)
+        supervisor.start()
+        stop.event.wait()
+        supervisor.join(timeout=5)
+        return 0
+    finally:
+        host.close()
         stop.restore()

@@ -218,9 +218,14 @@ def _serials(text: str | None) -> list[str] | None:
 
 
 def _camera_host(args: argparse.Namespace) -> int:
-    from cameras.camera_host import run_playback_host  # noqa: PLC0415 - keep `booth --help` fast
+    from cameras.camera_host import run_device_host, run_playback_host  # noqa: PLC0415 - keep `booth --help` fast
 
-    return run_playback_host(Path(args.playback), _serials(args.serials), args.domain, args.fps)
+    if args.playback:
+        if args.booth or args.source_dds_domain is not None:
+            raise CameraError("--booth and --source-dds-domain go with --devices (a recording set has its booth.toml)")
+        return run_playback_host(Path(args.playback), _serials(args.serials), args.domain, args.fps)
+    return run_device_host(_serials(args.serials), args.domain, Path(args.booth) if args.booth else None, args.fps,
+                           args.source_dds_domain)
 
 
 def _add_camera_host(commands: argparse._SubParsersAction) -> None:
@@ -236,11 +241,16 @@ def _add_camera_host(commands: argparse._SubParsersAction) -> None:
     )
     source = parser.add_mutually_exclusive_group(required=True)
     source.add_argument("--playback", metavar="DIR", help="serve this recording set's cameras")
+    source.add_argument("--devices", action="store_true", help="serve this host's RealSense cameras")
     parser.add_argument("--serials", metavar="S1,S2,...", help="serve only these cameras (default: all)")
     parser.add_argument("--domain", metavar="N", type=int, default=0, help="DDS domain to serve on, 0-232 "
                         "(default: 0)")
     parser.add_argument("--fps", metavar="F", type=int, help="frames per second (default: booth.toml [capture] fps, "
                         "else 30)")
+    parser.add_argument("--booth", metavar="FILE", help="--devices: the booth.toml whose [capture] profile to stream "
+                        "(default: 848x480 depth z16 and colour rgb8 at 30 fps, depth units 1 mm)")
+    parser.add_argument("--source-dds-domain", metavar="M", type=int, help="--devices: relay the cameras found on "
+                        "DDS domain M (bridging networks) instead of USB ones")
     parser.set_defaults(handler=_camera_host)
 
 

@@ -24,7 +24,7 @@ from cameras.recording import Recording
 from cameras.recording_set import open_recording_set
 from cameras.synth import synthesize
 from service.cli import main
-from tests.dds_booth import HostError, camera_hosts, domain_in_use, free_domain
+from tests.dds_booth import HostError, HostProcess, camera_hosts, domain_in_use, free_domain
 
 SEED = 5
 FPS = 15
@@ -301,3 +301,90 @@ def test_bad_input_is_a_clear_error_naming_it(tmp_path: Path, booth_set: Path,
     damaged = first / f"{open_recording_set(broken).booth.serials[0]}.bag"
     damaged.write_bytes(b"not a rosbag" * 100)
     assert str(damaged) in _fails(capsys, "--playback", str(broken), "--domain", str(free_domain()))
+
+
+@pytest.fixture(scope="module")
+def relay_booth(tmp_path_factory: pytest.TempPathFactory, booth_set: Path, recordings: dict) -> Path:
+    """A booth.toml whose capture profile is the recordings' (424x240 at FPS)."""
+    sample = next(iter(next(iter(recordings.values())).values()))
+    depth, color = sample.depth_intrinsics, sample.color_intrinsics
+    path = tmp_path_factory.mktemp("relay") / "booth.toml"
+    path.write_text((booth_set / "booth.toml").read_text(encoding="utf-8") + (
+        f"\n[capture]\ndepth_width = {depth.width}\ndepth_height = {depth.height}\n"
+        f"color_width = {color.width}\ncolor_height = {color.height}\nfps = {FPS}\n"), encoding="utf-8")
+    return path
+
+
+def test_a_relay_serves_another_domains_cameras_exactly(booth_set: Path, relay_booth: Path, recordings: dict) -> None:
+    rs = _rs()
+    serials = list(open_recording_set(booth_set).booth.serials[:2])
+    first = _positions(recordings)[0]
+    source, served = free_domain(), free_domain()
+    context = open_dds_context(served)
+    relay = HostProcess(["--devices", "--source-dds-domain", str(source), "--domain", str(served), "--booth",
+                         str(relay_booth), "--serials", ",".join(serials)], "relay")
+    with camera_hosts(booth_set, [serials], source, fps=FPS) as upstream:
+        try:
+            relay.start()
+            devices = wait_for_devices(context, serials)
+            for serial, device in devices.items():
+                recording = recordings[first][serial]
+                assert is_dds_device(device)
+                assert device.get_info(rs.camera_info.name) == recording.device.name
+                assert device.get_info(rs.camera_info.firmware_version) == recording.device.firmware
+                profiles = _profiles(device)
+                assert intrinsics_of(profiles["Depth"]) == recording.depth_intrinsics
+                assert intrinsics_of(profiles["Color"]) == recording.color_intrinsics
+                np.testing.assert_allclose(extrinsic(profiles["Depth"], profiles["Color"]),
+                                           recording.color_from_depth, atol=1e-7)
+                assert device.first_depth_sensor().get_depth_scale() == pytest.approx(recording.depth_scale,
+                                                                                      rel=1e-7)
+            serial = serials[0]
+            stream = Stream(context, serial)
+            try:
+                frames = stream.frames(6)
+                counter = stream.pipeline.wait_for_frames(FRAME_WAIT_MS).get_depth_frame()
+                assert counter.get_frame_metadata(rs.frame_metadata_value.frame_counter) == counter.get_frame_number()
+            finally:
+                stream.close()
+            recording = recordings[first][serial]
+            for depth, color, _, _, domain in frames:
+                index = _index_of(depth, list(recording.depth.images))
+                assert index is not None
+                assert np.array_equal(color, recording.frames()[index].color_rgb)
+                assert domain == rs.timestamp_domain.system_time  # the upstream host's clock, passed on
+            numbers = [number for _, _, number, _, _ in frames]
+            assert all(b > a for a, b in itertools.pairwise(numbers))
+
+            # the upstream host goes: the relay drops its cameras; it comes back: they are served again
+            upstream.kill(0, signal.SIGTERM)
+            _wait_listed(context, serials, listed=False)
+            upstream.restart(0)
+            _wait_listed(context, serials, listed=True)
+            stream = Stream(context, serial)
+            try:
+                assert _index_of(stream.frames(2)[-1][0], list(recording.depth.images)) is not None
+            finally:
+                stream.close()
+            assert f"camera {serial} left DDS domain {source}" in relay.stderr()
+        finally:
+            relay.end()
+
+
+def _wait_listed(context: Any, serials: list[str], listed: bool) -> None:
+    rs = _rs()
+    deadline = time.monotonic() + GONE_TIMEOUT_S + 15.0  # a restart reads its recordings before it broadcasts
+    while True:
+        present = {d.get_info(rs.camera_info.serial_number) for d in context.query_devices()}
+        if all((serial in present) == listed for serial in serials):
+            return
+        assert time.monotonic() < deadline, f"cameras {serials} {'never listed' if listed else 'still listed'}"
+        time.sleep(0.2)
+
+
+def test_a_device_host_with_nothing_to_serve_says_so(capsys: pytest.CaptureFixture[str]) -> None:
+    empty = free_domain()
+    error = _fails(capsys, "--devices", "--source-dds-domain", str(empty), "--domain", str(free_domain()),
+                   "--serials", "123456789012")
+    assert "cameras 123456789012: not found on DDS domain" in error
+    assert "serve itself" in _fails(capsys, "--devices", "--source-dds-domain", "150", "--domain", "150")
