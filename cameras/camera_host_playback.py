@@ -14,6 +14,8 @@ most half a frame period). Frame numbers count served framesets per camera, from
 
 from __future__ import annotations
 
+import functools
+import os
 import threading
 import time
 from collections import OrderedDict
@@ -35,6 +37,29 @@ CACHED_POSITIONS = 3  # the position served, the one prefetched and the one befo
 NS_PER_MS = 1_000_000
 NS_PER_S = 1_000_000_000
 MAX_CATCH_UP_TICKS = 1  # a host that fell behind skips ticks rather than sending a burst
+PARENT_POLL_S = 1.0  # how often a reader process checks that its host still runs
+
+
+@functools.cache
+def _end_with_parent() -> None:
+    """Started once in each reader process: end the process when the host that spawned it is gone.
+
+    A host ended by SIGKILL (tests do it; so does the OOM killer) cannot stop its readers, which
+    otherwise wait for work for ever, each holding a copy of librealsense."""
+    parent = os.getppid()
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(PARENT_POLL_S)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="parent-watch", daemon=True).start()
+
+
+def read_for_host(path: Path) -> Recording:
+    """:func:`cameras.playback.read_recording` in a reader process that ends with its host."""
+    _end_with_parent()
+    return read_recording(path)
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -102,7 +127,7 @@ class PositionLibrary:
 
     def _read(self, paths: Sequence[Path]) -> list[Recording | BaseException]:
         with self._pool_lock:
-            return self._pool.map(read_recording, [(path,) for path in paths])
+            return self._pool.map(read_for_host, [(path,) for path in paths])
 
     def describe(self) -> dict[str, ServedCamera]:
         """Each camera as its first recording (in position order) describes it; raises RecordingError

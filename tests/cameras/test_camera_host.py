@@ -18,7 +18,10 @@ import numpy as np
 import pytest
 
 from cameras.bag_writer import write_bag
+from cameras.camera_host_devices import DeviceHost
+from cameras.camera_host_server import pyrealdds
 from cameras.dds import DdsError, check_domain, dds_context_settings, is_dds_device, open_dds_context, wait_for_devices
+from cameras.interface import StreamProfile
 from cameras.playback import extrinsic, intrinsics_of, read_recording
 from cameras.recording import Recording
 from cameras.recording_set import open_recording_set
@@ -382,9 +385,14 @@ def _wait_listed(context: Any, serials: list[str], listed: bool) -> None:
         time.sleep(0.2)
 
 
-def test_a_device_host_with_nothing_to_serve_says_so(capsys: pytest.CaptureFixture[str]) -> None:
-    empty = free_domain()
-    error = _fails(capsys, "--devices", "--source-dds-domain", str(empty), "--domain", str(free_domain()),
-                   "--serials", "123456789012")
-    assert "cameras 123456789012: not found on DDS domain" in error
+def test_a_device_host_names_the_cameras_it_cannot_find(capsys: pytest.CaptureFixture[str]) -> None:
+    participant = pyrealdds().participant()
+    served = free_domain()
+    participant.init(served, "booth-tests")
+    warnings: list[str] = []
+    host = DeviceHost(["123456789012"], participant, StreamProfile(), free_domain(), warnings.append, served)
+    with pytest.raises(DdsError, match="cameras 123456789012: not found on DDS domain"):
+        host.wait_for_cameras(timeout_s=1.0)
+    host.close()
     assert "serve itself" in _fails(capsys, "--devices", "--source-dds-domain", "150", "--domain", "150")
+    assert "go with --devices" in _fails(capsys, "--playback", "x", "--source-dds-domain", "150")
