@@ -11,6 +11,8 @@ from __future__ import annotations
 import io
 import json
 import time
+import urllib.error
+import urllib.request
 import zipfile
 from pathlib import Path
 
@@ -22,10 +24,24 @@ from tests.browser.test_operator_page import captures_of, sign_in
 
 DOWNLOAD_TIMEOUT_MS = 180_000  # a scan reads and fuses 12 recordings in the service
 JOB_TIMEOUT_S = 600.0
+REQUEST_TIMEOUT_S = 300.0
 POLL_S = 0.5
 CAMERAS = 12
 # alone, the module first captures a session and calibrates it: minutes on a loaded machine
 pytestmark = pytest.mark.timeout(900)
+
+
+def post(service: Service, path: str, body: dict | None = None) -> tuple[int, bytes]:
+    """An operator POST that may take long (a capture on a loaded machine)."""
+    data = json.dumps(body).encode() if body is not None else None
+    headers = {"Authorization": f"Bearer {service.tokens['operator']}", "Content-Type": "application/json"}
+    request = urllib.request.Request(service.url + path, data=data, method="POST", headers=headers)
+    try:
+        with urllib.request.urlopen(request, timeout=REQUEST_TIMEOUT_S) as response:
+            return response.status, response.read()
+    except urllib.error.HTTPError as error:
+        with error:
+            return error.code, error.read()
 
 
 def a_version(service: Service) -> int:
@@ -33,13 +49,13 @@ def a_version(service: Service) -> int:
     history = service.json("/api/extrinsics/history", "reader")["data"]
     if history:
         return history[0]["version"]
-    status, _, body = service.request("/api/sessions", "operator", "POST")
+    status, body = post(service, "/api/sessions")
     assert status == 201, body
     session = json.loads(body)["id"]
     for height in captures_of(service.recordings):
-        status, _, body = service.request(f"/api/sessions/{session}/captures", "operator", "POST", {"height": height})
+        status, body = post(service, f"/api/sessions/{session}/captures", {"height": height})
         assert status == 201, body
-    status, _, body = service.request(f"/api/sessions/{session}/calibrate", "operator", "POST", {"method": "paper"})
+    status, body = post(service, f"/api/sessions/{session}/calibrate", {"method": "paper"})
     assert status == 202, body
     job = json.loads(body)["job_id"]
     deadline = time.monotonic() + JOB_TIMEOUT_S
