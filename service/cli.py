@@ -147,19 +147,24 @@ def _export(args: argparse.Namespace) -> int:
         Path(args.recordings) if args.recordings else None,
         args.workers,
         frame=args.frame,
+        force=args.force,
     )
 
 
 def _add_export(commands: argparse._SubParsersAction) -> None:
     parser = commands.add_parser(
         "export",
-        help="export an extrinsics document (calibmarker .cfg, merged PLY)",
+        help="export an extrinsics document (calibmarker .cfg, merged PLY, Open3D)",
         description="calibmarker: the paper's calibrationFile.cfg (idCam:k= serial, matCam:k= 16 row-major "
-        "values, k from 0). ply: the cube regions of a recording set merged with these extrinsics.",
+        "values, k from 0). ply: the cube regions of a recording set merged with these extrinsics. open3d: a "
+        "folder of Open3D PinholeCameraParameters per camera and stream, PinholeCameraTrajectory files, and a "
+        "depth-correction map per camera (.npy, one factor per depth pixel), described by its cameras.json.",
     )
     parser.add_argument("extrinsics", help="an extrinsics JSON written by booth calibrate")
-    parser.add_argument("--format", required=True, choices=["calibmarker", "ply"])
-    parser.add_argument("--out", help="output file (calibmarker: default standard output; ply: required)")
+    parser.add_argument("--format", required=True, choices=["calibmarker", "ply", "open3d"])
+    parser.add_argument("--out", help="output (calibmarker: a file, default standard output; ply: a file, required; "
+                        "open3d: a folder, default <extrinsics>-open3d beside the document)")
+    parser.add_argument("--force", action="store_true", help="replace an existing open3d --out folder")
     parser.add_argument("--recordings", help="recording set whose cube regions to merge (ply only)")
     parser.add_argument(
         "--frame",
@@ -170,6 +175,39 @@ def _add_export(commands: argparse._SubParsersAction) -> None:
     )
     parser.add_argument("--workers", type=int, default=2, help="worker processes (default: 2)")
     parser.set_defaults(handler=_export)
+
+
+def _fuse(args: argparse.Namespace) -> int:
+    from service.commands import fuse_command  # noqa: PLC0415
+
+    return fuse_command(Path(args.capture), Path(args.extrinsics), Path(args.out), mesh=args.mesh,
+                        position=args.position, frame=args.frame, voxel_mm=args.voxel_mm, workers=args.workers,
+                        force=args.force)
+
+
+def _add_fuse(commands: argparse._SubParsersAction) -> None:
+    parser = commands.add_parser(
+        "fuse",
+        help="merge one capture of every camera into a coloured PLY (or a mesh) with a calibration applied",
+        description="Each camera's depth (its burst's per-pixel median, flying pixels removed, corrected by the "
+        "document's depth scale and field) lifted with its own intrinsics, coloured from its colour stream and "
+        "placed with its pose: the picture to check a calibration by, or a scan of whoever stood in the booth.",
+    )
+    parser.add_argument("capture", help="a position folder of recordings (<serial>.bag|.db3), or a recording set / "
+                        "session (booth.toml + position folders: name the position with --position if it has more)")
+    parser.add_argument("--extrinsics", required=True, help="the extrinsics JSON to apply")
+    parser.add_argument("--out", required=True, help="the PLY to write")
+    parser.add_argument("--mesh", action="store_true", help="write a TSDF mesh (Open3D ScalableTSDFVolume) instead "
+                        "of the point cloud")
+    parser.add_argument("--position", help="the position of a recording set to fuse (e.g. h01-c1)")
+    parser.add_argument("--frame", default="reference", choices=["reference", "booth"],
+                        help="frame of the output: reference (default) or booth (needs a document calibrated with "
+                        "--frame booth)")
+    parser.add_argument("--voxel-mm", type=float, help="mesh: the TSDF voxel (default 8; 4 for detail); cloud: "
+                        "thin to one point per voxel of this size (default: every point)")
+    parser.add_argument("--workers", type=int, default=2, help="worker processes reading recordings (default: 2)")
+    parser.add_argument("--force", action="store_true", help="replace an existing --out file")
+    parser.set_defaults(handler=_fuse)
 
 
 def _compare(args: argparse.Namespace) -> int:
@@ -218,9 +256,14 @@ def _serials(text: str | None) -> list[str] | None:
 
 
 def _camera_host(args: argparse.Namespace) -> int:
-    from cameras.camera_host import run_playback_host  # noqa: PLC0415 - keep `booth --help` fast
+    from cameras.camera_host import run_device_host, run_playback_host  # noqa: PLC0415 - keep `booth --help` fast
 
-    return run_playback_host(Path(args.playback), _serials(args.serials), args.domain, args.fps)
+    if args.playback:
+        if args.booth or args.source_dds_domain is not None:
+            raise CameraError("--booth and --source-dds-domain go with --devices (a recording set has its booth.toml)")
+        return run_playback_host(Path(args.playback), _serials(args.serials), args.domain, args.fps)
+    return run_device_host(_serials(args.serials), args.domain, Path(args.booth) if args.booth else None, args.fps,
+                           args.source_dds_domain)
 
 
 def _add_camera_host(commands: argparse._SubParsersAction) -> None:
@@ -236,11 +279,16 @@ def _add_camera_host(commands: argparse._SubParsersAction) -> None:
     )
     source = parser.add_mutually_exclusive_group(required=True)
     source.add_argument("--playback", metavar="DIR", help="serve this recording set's cameras")
+    source.add_argument("--devices", action="store_true", help="serve this host's RealSense cameras")
     parser.add_argument("--serials", metavar="S1,S2,...", help="serve only these cameras (default: all)")
     parser.add_argument("--domain", metavar="N", type=int, default=0, help="DDS domain to serve on, 0-232 "
                         "(default: 0)")
     parser.add_argument("--fps", metavar="F", type=int, help="frames per second (default: booth.toml [capture] fps, "
                         "else 30)")
+    parser.add_argument("--booth", metavar="FILE", help="--devices: the booth.toml whose [capture] profile to stream "
+                        "(default: 848x480 depth z16 and colour rgb8 at 30 fps, depth units 1 mm)")
+    parser.add_argument("--source-dds-domain", metavar="M", type=int, help="--devices: relay the cameras found on "
+                        "DDS domain M (bridging networks) instead of USB ones")
     parser.set_defaults(handler=_camera_host)
 
 
@@ -410,6 +458,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_inspect(commands)
     _add_calibrate(commands)
     _add_export(commands)
+    _add_fuse(commands)
     _add_compare(commands)
     _add_tune(commands)
     _add_serve(commands)

@@ -8,6 +8,7 @@ no test asserts an elapsed time.
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import os
 import signal
@@ -754,6 +755,24 @@ def test_the_camera_process_is_restarted_when_it_dies_and_its_cameras_stream_aga
 
     wait_for(lambda: supervisor.alive() and supervisor.pid != first, "a new camera process")
     wait_for(lambda: all(backend.health()[s].state == CameraState.READY for s in BOOTH_SERIALS), "streaming again")
+    assert all(isinstance(r, Recording) for r in backend_capture(backend).values())
+
+
+def test_a_camera_process_that_stops_answering_is_replaced(backends: Any) -> None:
+    backend = backends(FakeBooth())
+    backend.open()
+    wait_for(lambda: all(backend.health()[s].state == CameraState.READY for s in BOOTH_SERIALS), "ready")
+    hung = backend.supervisor.pid
+    assert hung is not None
+    os.kill(hung, signal.SIGSTOP)  # alive but silent, as when librealsense holds the GIL in a wedged call
+    try:
+        wait_for(lambda: any("hung" in failure for failure in backend.supervisor.failures), "the hang detected")
+    finally:
+        with contextlib.suppress(ProcessLookupError):
+            os.kill(hung, signal.SIGKILL)
+
+    wait_for(lambda: all(backend.health()[s].state == CameraState.READY for s in BOOTH_SERIALS), "streaming again")
+    assert backend.supervisor.pid != hung
     assert all(isinstance(r, Recording) for r in backend_capture(backend).values())
 
 
