@@ -462,8 +462,7 @@ class CameraStream:
                 self._calibration = calibration
                 self._active_sensor = sensor
                 self._reading = _Reading(ExposureSettle(self._warmup_frames))
-                self._state = StreamState.SETTLING
-                self._problem = None
+                self._state = StreamState.SETTLING  # its problem, if any, stays until a settled frameset
         if obsolete:
             self._stop(pipeline, generation)
             return None
