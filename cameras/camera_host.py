@@ -231,7 +231,7 @@ def run_playback_host(root: Path, serials: Sequence[str] | None = None, domain: 
         def handle(line: str) -> None:
             try:
                 host.switch(line)
-            except CameraError as error:
+            except Exception as error:  # the host must not serve on with a dead command reader
                 failure.append(error)
                 stop.event.set()
 

@@ -110,6 +110,7 @@ class DeviceHost:
         self.warn = warn
         self.cameras: dict[str, SourceCamera] = {}
         self._gone: set[str] = set()
+        self._refused: set[str] = set()  # listed cameras that could not be served: tried again once they return
         self._lock = threading.Lock()
         self._metadata = _metadata_keys(self.rs)
         self.source.set_devices_changed_callback(self._on_devices_changed)
@@ -288,6 +289,7 @@ class DeviceHost:
                 self._open(serial, device)
             except (CameraConfigError, RuntimeError) as error:
                 failures[serial] = error
+                self._refused.add(serial)
                 self.warn(str(error) if isinstance(error, CameraConfigError) else f"camera {serial}: {error}")
         if not self.cameras:
             details = "; ".join(str(error) for error in failures.values())
@@ -304,12 +306,15 @@ class DeviceHost:
                 self.warn(f"camera {camera.serial} left {self.where}: disconnected")
                 self._close(camera)
             self._check_silence()
-            for serial, device in self._listed().items():
-                if serial in self.cameras:
+            listed = self._listed()
+            self._refused &= set(listed)
+            for serial, device in listed.items():
+                if serial in self.cameras or serial in self._refused:
                     continue
                 try:
                     self._open(serial, device)
                 except (CameraConfigError, RuntimeError) as error:
+                    self._refused.add(serial)
                     self.warn(f"camera {serial} appeared on {self.where} but cannot be served: {error}")
                     continue
                 server = self.cameras[serial].server

@@ -318,60 +318,68 @@ def relay_booth(tmp_path_factory: pytest.TempPathFactory, booth_set: Path, recor
     return path
 
 
-def test_a_relay_serves_another_domains_cameras_exactly(booth_set: Path, relay_booth: Path, recordings: dict) -> None:
+def test_a_relay_serves_another_domains_cameras_exactly(hosts: Any, domain: int, devices: dict[str, Any],
+                                                       relay_booth: Path, recordings: dict) -> None:
     rs = _rs()
-    serials = list(open_recording_set(booth_set).booth.serials[:2])
+    serials = list(devices)[:2]
     first = _positions(recordings)[0]
-    source, served = free_domain(), free_domain()
+    hosts.switch(first)
+    served = free_domain()
     context = open_dds_context(served)
-    relay = HostProcess(["--devices", "--source-dds-domain", str(source), "--domain", str(served), "--booth",
+    relay = HostProcess(["--devices", "--source-dds-domain", str(domain), "--domain", str(served), "--booth",
                          str(relay_booth), "--serials", ",".join(serials)], "relay")
-    with camera_hosts(booth_set, [serials], source, fps=FPS) as upstream:
-        try:
-            relay.start()
-            devices = wait_for_devices(context, serials)
-            for serial, device in devices.items():
-                recording = recordings[first][serial]
-                assert is_dds_device(device)
-                assert device.get_info(rs.camera_info.name) == recording.device.name
-                assert device.get_info(rs.camera_info.firmware_version) == recording.device.firmware
-                profiles = _profiles(device)
-                assert intrinsics_of(profiles["Depth"]) == recording.depth_intrinsics
-                assert intrinsics_of(profiles["Color"]) == recording.color_intrinsics
-                np.testing.assert_allclose(extrinsic(profiles["Depth"], profiles["Color"]),
-                                           recording.color_from_depth, atol=1e-7)
-                assert device.first_depth_sensor().get_depth_scale() == pytest.approx(recording.depth_scale,
-                                                                                      rel=1e-7)
-            serial = serials[0]
-            stream = Stream(context, serial)
-            try:
-                frames = stream.frames(6)
-                counter = stream.pipeline.wait_for_frames(FRAME_WAIT_MS).get_depth_frame()
-                assert counter.get_frame_metadata(rs.frame_metadata_value.frame_counter) == counter.get_frame_number()
-            finally:
-                stream.close()
+    try:
+        relay.start()
+        relayed = wait_for_devices(context, serials)
+        for serial, device in relayed.items():
             recording = recordings[first][serial]
-            for depth, color, _, _, domain in frames:
-                index = _index_of(depth, list(recording.depth.images))
-                assert index is not None
-                assert np.array_equal(color, recording.frames()[index].color_rgb)
-                assert domain == rs.timestamp_domain.system_time  # the upstream host's clock, passed on
-            numbers = [number for _, _, number, _, _ in frames]
-            assert all(b > a for a, b in itertools.pairwise(numbers))
-
-            # the upstream host goes: the relay drops its cameras; it comes back: they are served again
-            upstream.kill(0, signal.SIGTERM)
-            _wait_listed(context, serials, listed=False)
-            upstream.restart(0)
-            _wait_listed(context, serials, listed=True)
-            stream = Stream(context, serial)
-            try:
-                assert _index_of(stream.frames(2)[-1][0], list(recording.depth.images)) is not None
-            finally:
-                stream.close()
-            assert f"camera {serial} left DDS domain {source}" in relay.stderr()
+            assert is_dds_device(device)
+            assert device.get_info(rs.camera_info.name) == recording.device.name
+            assert device.get_info(rs.camera_info.firmware_version) == recording.device.firmware
+            profiles = _profiles(device)
+            assert intrinsics_of(profiles["Depth"]) == recording.depth_intrinsics
+            assert intrinsics_of(profiles["Color"]) == recording.color_intrinsics
+            np.testing.assert_allclose(extrinsic(profiles["Depth"], profiles["Color"]), recording.color_from_depth,
+                                       atol=1e-7)
+            assert device.first_depth_sensor().get_depth_scale() == pytest.approx(recording.depth_scale, rel=1e-7)
+        serial = serials[0]
+        recording = recordings[first][serial]
+        stream = Stream(context, serial)
+        try:
+            frames = stream.frames(6)
+            counter = stream.pipeline.wait_for_frames(FRAME_WAIT_MS).get_depth_frame()
+            assert counter.get_frame_metadata(rs.frame_metadata_value.frame_counter) == counter.get_frame_number()
         finally:
-            relay.end()
+            stream.close()
+        for depth, color, _, _, timestamp_domain in frames:
+            index = _index_of(depth, list(recording.depth.images))
+            assert index is not None
+            assert np.array_equal(color, recording.frames()[index].color_rgb)
+            assert timestamp_domain == rs.timestamp_domain.system_time  # the upstream host's clock, passed on
+        numbers = [number for _, _, number, _, _ in frames]
+        assert all(b > a for a, b in itertools.pairwise(numbers))
+
+        # a relay asked for a profile the cameras lack names them and what they offer
+        wrong = HostProcess(["--devices", "--source-dds-domain", str(domain), "--domain", str(free_domain()),
+                             "--serials", serial], "wrong-profile relay")
+        with pytest.raises(HostError, match=rf"camera {serial}: has no depth z16 848x480@30 \(it offers "
+                                            rf"{recording.depth_intrinsics.width}x"):
+            wrong.start()
+        wrong.end()
+
+        # the upstream host goes: the relay drops its cameras; it comes back: they are served again
+        hosts.kill(0, signal.SIGTERM)
+        _wait_listed(context, serials, listed=False)
+        hosts.restart(0)
+        _wait_listed(context, serials, listed=True)
+        stream = Stream(context, serial)
+        try:
+            assert _index_of(stream.frames(2)[-1][0], list(recording.depth.images)) is not None
+        finally:
+            stream.close()
+        assert f"camera {serial} left DDS domain {domain}" in relay.stderr()
+    finally:
+        relay.end()
 
 
 def _wait_listed(context: Any, serials: list[str], listed: bool) -> None:
