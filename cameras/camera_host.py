@@ -268,10 +268,13 @@ def run_device_host(serials: Sequence[str] | None = None, domain: int = DEFAULT_
     output = output or HostOutput()
     profile = device_profile(booth, fps)
     domain = check_domain(domain, "--domain")
+    if source_domain is not None and check_domain(source_domain, "--source-dds-domain") == domain:
+        raise DdsError(f"--source-dds-domain {source_domain} is the domain served: a relay would serve itself")
     stop = StopSignal.install()
-    participant = Participant(domain, "devices")
-    host = DeviceHost(serials, participant.handle, profile, source_domain, output.warn, domain)
+    host = None
     try:
+        participant = Participant(domain, "devices")
+        host = DeviceHost(serials, participant.handle, profile, source_domain, output.warn)
         servers = host.open_all(host.wait_for_cameras())
         broadcast_all(servers)
         output.say("ready")
@@ -282,5 +285,6 @@ def run_device_host(serials: Sequence[str] | None = None, domain: int = DEFAULT_
         supervisor.join(timeout=5)
         return 0
     finally:
-        host.close()
+        if host is not None:
+            host.close()
         stop.restore()

@@ -21,14 +21,14 @@ from __future__ import annotations
 import contextlib
 import json
 import threading
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
 from cameras.camera_host_server import DdsCameraServer, ServedCamera, ServedFrame
-from cameras.dds import DISCOVERY_TIMEOUT_S, DdsError, check_domain, dds_context_json, is_dds_device
+from cameras.dds import DISCOVERY_TIMEOUT_S, DdsError, dds_context_json, is_dds_device
 from cameras.errors import CameraConfigError
 from cameras.interface import StreamProfile
 from cameras.playback import device_info, enum_name, extrinsic, intrinsics_of
@@ -96,14 +96,12 @@ class DeviceHost:
     """Serves the devices of a librealsense context (USB, or DDS ``source_domain``) on DDS ``domain``."""
 
     def __init__(self, serials: Sequence[str] | None, participant: Any, profile: StreamProfile,
-                 source_domain: int | None, warn: Any, domain: int) -> None:
+                 source_domain: int | None, warn: Callable[[str], None]) -> None:
         self.rs = _rs()
         self.wanted = list(dict.fromkeys(serials)) if serials else None
         self.participant = participant
         self.profile = profile
         self.relay = source_domain is not None
-        if source_domain is not None and check_domain(source_domain, "--source-dds-domain") == domain:
-            raise DdsError(f"--source-dds-domain {source_domain} is the domain served: a relay would serve itself")
         self.source = (self.rs.context(dds_context_json(source_domain, "booth camera-host relay"))
                        if source_domain is not None else self.rs.context(json.dumps({"dds": {"enabled": False}})))
         self.where = f"DDS domain {source_domain}" if source_domain is not None else "USB"

@@ -398,7 +398,7 @@ def test_a_device_host_names_the_cameras_it_cannot_find(capsys: pytest.CaptureFi
     served = free_domain()
     participant.init(served, "booth-tests")
     warnings: list[str] = []
-    host = DeviceHost(["123456789012"], participant, StreamProfile(), free_domain(), warnings.append, served)
+    host = DeviceHost(["123456789012"], participant, StreamProfile(), free_domain(), warnings.append)
     with pytest.raises(DdsError, match="cameras 123456789012: not found on DDS domain"):
         host.wait_for_cameras(timeout_s=1.0)
     host.close()
