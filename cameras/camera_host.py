@@ -43,7 +43,10 @@ MIN_FPS = 1
 MAX_FPS = 300  # the fastest D4xx depth mode
 # 12 devices broadcast at once from one process were discovered as 11; spaced broadcasts all were
 BROADCAST_SPACING_S = 0.25
-READ_WORKERS = 2
+# reader processes: each costs a Python with librealsense (2-4 s of CPU to start); one reads a position of
+# a few cameras in about a second, two pay off from a PC's worth of cameras up (several hosts start at once)
+READ_WORKERS_MAX = 2
+CAMERAS_PER_READER = 4
 SWITCH_TIMEOUT_S = 30.0  # reading a position takes about a second; a publisher stuck this long has failed
 
 
@@ -221,7 +224,8 @@ def run_playback_host(root: Path, serials: Sequence[str] | None = None, domain: 
     """
     output = output or HostOutput()
     stop = StopSignal.install()
-    pool = IsolatedPool(READ_WORKERS)
+    cameras = len(serials) if serials else CAMERAS_PER_READER * READ_WORKERS_MAX
+    pool = IsolatedPool(min(READ_WORKERS_MAX, -(-cameras // CAMERAS_PER_READER)))
     host = None
     try:
         host = PlaybackHost(root, serials, domain, fps, output, pool)

@@ -249,7 +249,9 @@ class CameraHosts:
         """Send ``sig`` (default SIGKILL) to host ``index`` and, unless it is SIGSTOP/SIGCONT, wait for its end."""
         host = self.hosts[index]
         host.signal(sig)
-        if sig not in (signal.SIGSTOP, signal.SIGCONT) and host.wait() is None:
+        if sig in (signal.SIGSTOP, signal.SIGCONT):
+            host.stopped = sig == signal.SIGSTOP
+        elif host.wait() is None:
             raise host.fail(f"did not end on signal {signal.Signals(sig).name}")
 
     def stop(self, index: int) -> None:
