@@ -152,7 +152,6 @@ class PlaybackHost:
         self.library = PositionLibrary(self.recordings, chosen, self.fps, pool)
         self.servers: dict[str, DdsCameraServer] = {}
         self.publisher: PlaybackPublisher | None = None
-        self.current: str | None = None
         self._switch_lock = threading.Lock()
 
     def _publish(self, serial: str, frame: ServedFrame) -> None:
@@ -174,7 +173,6 @@ class PlaybackHost:
         self._warn_slow_images()
         self.publisher = PlaybackPublisher(list(self.servers), self.fps, self._publish)
         self.publisher.start(position)
-        self.current = first
         self._report(first, position)
         self.output.say(f"serving {first}")
         self._prefetch_after(first)
@@ -204,7 +202,6 @@ class PlaybackHost:
             self._report(name, position)
             if not self.publisher.switch(position, SWITCH_TIMEOUT_S):
                 raise CameraError(f"the publishing loop stopped: {self.publisher.error!r}")
-            self.current = name
             self.output.say(f"serving {name}")
             self._prefetch_after(name)
 

@@ -36,7 +36,7 @@ from cameras.playback import device_info, enum_name, extrinsic, intrinsics_of
 NS_PER_MS = 1_000_000
 RESCAN_S = 1.0  # how often the host looks for cameras that appeared or fell silent
 SILENT_AFTER_S = 5.0  # a streaming camera without a frame for this long is reported (once)
-DEPTH_UNITS_TOLERANCE = 1e-6  # the SDK keeps depth units as float32
+OPTION_TOLERANCE = 1e-6  # option values are float32 in the SDK: depth units 0.001 reads back 0.0010000000474
 
 
 def _rs() -> Any:
@@ -215,7 +215,7 @@ class DeviceHost:
             if not sensor.supports(option):
                 continue
             try:
-                if abs(sensor.get_option(option) - value) > DEPTH_UNITS_TOLERANCE:
+                if abs(sensor.get_option(option) - value) > OPTION_TOLERANCE:
                     sensor.set_option(option, value)
             except RuntimeError as error:
                 raise CameraConfigError(serial, f"cannot set {option} to {value}: {error}") from error

@@ -141,18 +141,26 @@ class PositionLibrary:
         if silent:
             raise RecordingError(f"{self.recordings.root}: camera {silent[0]} has no recording in any position")
         paths = [first[serial] for serial in self.serials]
-        for serial, result in zip(self.serials, self._read(paths), strict=True):
+        read = dict(zip(self.serials, self._read(paths), strict=True))
+        for serial, result in read.items():
             if isinstance(result, BaseException):
                 raise RecordingError(f"{first[serial]}: cannot be served: {result}") from result
             self.cameras[serial] = ServedCamera.of_recording(result, self.fps)
+        # what was read of the first position is that position's frames: it need not be read again
+        name = self.names[0]
+        files = self.recordings.positions[name]
+        done: Future[Position] = Future()
+        done.set_result(self._position(name, {serial: read[serial] for serial in self.serials
+                                              if first[serial] == files.get(serial)}))
+        with self._loads_lock:
+            self._loads[name] = done
         return self.cameras
 
-    def _load(self, name: str) -> Position:
+    def _position(self, name: str, read: dict[str, Recording | BaseException]) -> Position:
+        """Position ``name`` from its recordings as read (``{serial: Recording or the error reading it}``)."""
         files = self.recordings.positions[name]
-        present = [serial for serial in self.serials if serial in files]
-        results = self._read([files[serial] for serial in present])
         position: Position = {serial: f"has no recording at {name}" for serial in self.serials}
-        for serial, result in zip(present, results, strict=True):
+        for serial, result in read.items():
             if isinstance(result, BaseException):
                 position[serial] = f"{files[serial]} cannot be read: {result}"
                 continue
@@ -160,6 +168,12 @@ class PositionLibrary:
             position[serial] = (f"{files[serial]}: {mismatch}" if mismatch
                                 else PositionFrames.of_recording(result, self.fps))
         return position
+
+    def _load(self, name: str) -> Position:
+        files = self.recordings.positions[name]
+        present = [serial for serial in self.serials if serial in files]
+        return self._position(name, dict(zip(present, self._read([files[serial] for serial in present]),
+                                             strict=True)))
 
     def _future(self, name: str) -> Future[Position]:
         if name not in self.recordings.positions:

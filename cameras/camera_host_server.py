@@ -33,10 +33,7 @@ COLOR_STREAM = "Color"
 DEPTH_SENSOR = "Stereo Module"  # the D4xx sensor names librealsense reports
 COLOR_SENSOR = "RGB Camera"
 DEPTH_UNITS_OPTION = "Depth Units"
-TIMESTAMP_DOMAIN_HARDWARE_CLOCK = 0  # rs2_timestamp_domain values, as the metadata header carries them
-TIMESTAMP_DOMAIN_SYSTEM_TIME = 1
-TIMESTAMP_DOMAIN_GLOBAL_TIME = 2
-TIMESTAMP_DOMAINS = {"hardware_clock": 0, "system_time": 1, "global_time": 2}
+TIMESTAMP_DOMAIN_SYSTEM_TIME = 1  # rs2_timestamp_domain's value, as the metadata header carries it
 DISCONNECT_ACK_TIMEOUT_S = 1.0  # how long a disconnect waits for clients to acknowledge it
 REPLY_DELAY_S = 0.05  # see DdsCameraServer._on_control
 

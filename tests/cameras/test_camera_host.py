@@ -404,3 +404,21 @@ def test_a_device_host_names_the_cameras_it_cannot_find(capsys: pytest.CaptureFi
     host.close()
     assert "serve itself" in _fails(capsys, "--devices", "--source-dds-domain", "150", "--domain", "150")
     assert "go with --devices" in _fails(capsys, "--playback", "x", "--source-dds-domain", "150")
+
+
+@pytest.mark.parametrize("fast", [True, False])
+def test_an_image_message_holds_exactly_the_pixels_given(fast: bool, rng: np.random.Generator) -> None:
+    from cameras.camera_host_server import _ImageBuffer  # noqa: PLC0415 - the one private piece worth its own test
+
+    dds = pyrealdds()
+    for shape, dtype in (((240, 424), np.uint16), ((240, 424, 3), np.uint8)):
+        buffer = _ImageBuffer(dds, shape[1], shape[0], 1 if len(shape) == 2 else 3, np.dtype(dtype))
+        assert buffer.fast  # pyrealdds 2.59 exposes the message's own buffer
+        if not fast:
+            buffer._address = None
+        for _ in range(2):  # the second fill must replace the first
+            image = rng.integers(0, np.iinfo(dtype).max, shape, dtype=dtype)
+            message = buffer.fill(image, dds.time.from_ns(123))
+            assert np.array_equal(np.frombuffer(message.data, dtype).reshape(shape), image)
+        with pytest.raises(DdsError, match="where the stream serves"):
+            buffer.fill(image[:10], dds.time.from_ns(1))
