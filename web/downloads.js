@@ -44,11 +44,13 @@ export class DownloadsSection {
     }
   }
 
-  render(version) {
+  /** The section for `version`, with `chooser` (the version select) under its heading. */
+  render(version, chooser) {
     if (version === null || version === undefined) return null;
     const offered = files(version).filter(([, , , , role]) => role === "reader" || this.canOperate);
     return h("section", { "aria-labelledby": "downloads-title", id: "downloads", "data-version": version },
-      h("h3", { id: "downloads-title" }, `Downloads of v${version}`),
+      h("h3", { id: "downloads-title" }, "Downloads"),
+      chooser,
       h("p", { class: "hint" }, "The Open3D export holds each camera's intrinsics, pose and depth-correction map; "
         + "the scan fuses one capture of the calibration's session and takes a few seconds."),
       h("div", { class: "actions" }, offered.map(([id, label, route, filename]) => {

@@ -141,9 +141,8 @@ export class HistoryPanel {
       this.render();
     } }, this.versions.map((v) => h("option", { value: v.version, selected: v.version === this.downloadVersion },
       `v${v.version}${v.current ? " (in use)" : ""}`)));
-    return h("div", { class: "downloads" },
-      h("span", { class: "field" }, h("label", { for: "downloads-version" }, "Version"), chooser),
-      this.downloads.render(this.downloadVersion));
+    return this.downloads.render(this.downloadVersion,
+      h("span", { class: "field" }, h("label", { for: "downloads-version" }, "Version"), chooser));
   }
 
   renderDiff() {
