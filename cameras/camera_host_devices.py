@@ -21,14 +21,14 @@ from __future__ import annotations
 import contextlib
 import json
 import threading
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
 from cameras.camera_host_server import DdsCameraServer, ServedCamera, ServedFrame
-from cameras.dds import DISCOVERY_TIMEOUT_S, DdsError, check_domain, dds_context_json, is_dds_device
+from cameras.dds import DISCOVERY_TIMEOUT_S, DdsError, dds_context_json, is_dds_device
 from cameras.errors import CameraConfigError
 from cameras.interface import StreamProfile
 from cameras.playback import device_info, enum_name, extrinsic, intrinsics_of
@@ -96,20 +96,19 @@ class DeviceHost:
     """Serves the devices of a librealsense context (USB, or DDS ``source_domain``) on DDS ``domain``."""
 
     def __init__(self, serials: Sequence[str] | None, participant: Any, profile: StreamProfile,
-                 source_domain: int | None, warn: Any, domain: int) -> None:
+                 source_domain: int | None, warn: Callable[[str], None]) -> None:
         self.rs = _rs()
         self.wanted = list(dict.fromkeys(serials)) if serials else None
         self.participant = participant
         self.profile = profile
         self.relay = source_domain is not None
-        if source_domain is not None and check_domain(source_domain, "--source-dds-domain") == domain:
-            raise DdsError(f"--source-dds-domain {source_domain} is the domain served: a relay would serve itself")
         self.source = (self.rs.context(dds_context_json(source_domain, "booth camera-host relay"))
                        if source_domain is not None else self.rs.context(json.dumps({"dds": {"enabled": False}})))
         self.where = f"DDS domain {source_domain}" if source_domain is not None else "USB"
         self.warn = warn
         self.cameras: dict[str, SourceCamera] = {}
         self._gone: set[str] = set()
+        self._refused: set[str] = set()  # listed cameras that could not be served: tried again once they return
         self._lock = threading.Lock()
         self._metadata = _metadata_keys(self.rs)
         self.source.set_devices_changed_callback(self._on_devices_changed)
@@ -288,6 +287,7 @@ class DeviceHost:
                 self._open(serial, device)
             except (CameraConfigError, RuntimeError) as error:
                 failures[serial] = error
+                self._refused.add(serial)
                 self.warn(str(error) if isinstance(error, CameraConfigError) else f"camera {serial}: {error}")
         if not self.cameras:
             details = "; ".join(str(error) for error in failures.values())
@@ -304,12 +304,15 @@ class DeviceHost:
                 self.warn(f"camera {camera.serial} left {self.where}: disconnected")
                 self._close(camera)
             self._check_silence()
-            for serial, device in self._listed().items():
-                if serial in self.cameras:
+            listed = self._listed()
+            self._refused &= set(listed)
+            for serial, device in listed.items():
+                if serial in self.cameras or serial in self._refused:
                     continue
                 try:
                     self._open(serial, device)
                 except (CameraConfigError, RuntimeError) as error:
+                    self._refused.add(serial)
                     self.warn(f"camera {serial} appeared on {self.where} but cannot be served: {error}")
                     continue
                 server = self.cameras[serial].server
