@@ -140,7 +140,10 @@ def wait_for_devices(
     while True:
         found = {}
         for device in context.query_devices():
-            serial = device.get_info(rs.camera_info.serial_number)
+            try:
+                serial = device.get_info(rs.camera_info.serial_number)
+            except RuntimeError:
+                continue  # a device going away (or re-enumerating) refuses; it is looked at again next poll
             if serial in wanted:
                 found[serial] = device
         if len(found) == len(wanted):

@@ -204,11 +204,13 @@ class HostProcess:
 class CameraHosts:
     """Camera hosts serving groups of one recording set's cameras on one domain (see :func:`camera_hosts`)."""
 
-    def __init__(self, recording_set: Path, groups: Sequence[Sequence[str]], domain: int, fps: int) -> None:
+    def __init__(self, recording_set: Path, groups: Sequence[Sequence[str]], domain: int, fps: float) -> None:
+        if not float(fps).is_integer():
+            raise ValueError(f"fps {fps}: a camera host serves whole frame rates (DDS profiles carry integers)")
         self.recording_set = Path(recording_set)
         self.groups = [list(group) for group in groups]
         self.domain = domain
-        self.fps = fps
+        self.fps = int(fps)
         self.hosts = [
             HostProcess(["--playback", str(self.recording_set), "--serials", ",".join(group), "--domain",
                          str(domain), "--fps", str(fps)], f"camera-host {index} ({','.join(group)})")
@@ -284,10 +286,11 @@ class CameraHosts:
 
 
 @contextmanager
-def camera_hosts(recording_set: Path, groups: Sequence[Sequence[str]], domain: int, fps: int = 15,
+def camera_hosts(recording_set: Path, groups: Sequence[Sequence[str]], domain: int, fps: float = 15,
                  ready_timeout_s: float = READY_TIMEOUT_S) -> Iterator[CameraHosts]:
-    """One ``booth camera-host --playback`` process per group of serials, all on ``domain`` at ``fps``;
-    yields once every host said ``ready`` (a HostError with the host's stderr if one did not)."""
+    """One ``booth camera-host --playback`` process per group of serials, all on ``domain`` at ``fps`` (a whole
+    number of frames per second); yields once every host said ``ready`` (a HostError with the host's stderr
+    if one did not)."""
     hosts = CameraHosts(recording_set, groups, domain, fps)
     try:
         hosts.start(ready_timeout_s)
