@@ -18,6 +18,7 @@ client then sees a connected camera whose frames time out, never another positio
 
 from __future__ import annotations
 
+import dataclasses
 import signal
 import sys
 import threading
@@ -27,11 +28,13 @@ from pathlib import Path
 from types import FrameType
 from typing import Any, TextIO
 
+from cameras.booth_config import load_booth_config
+from cameras.camera_host_devices import DeviceHost
 from cameras.camera_host_playback import PlaybackPublisher, Position, PositionFrames, PositionLibrary
 from cameras.camera_host_server import DdsCameraServer, ServedFrame, pyrealdds
 from cameras.dds import DdsError, check_domain, serving_host_name
 from cameras.errors import CameraError, RecordingError
-from cameras.interface import capture_settings
+from cameras.interface import StreamProfile, capture_settings
 from cameras.isolation import IsolatedPool
 from cameras.recording_set import open_recording_set
 
@@ -40,7 +43,10 @@ MIN_FPS = 1
 MAX_FPS = 300  # the fastest D4xx depth mode
 # 12 devices broadcast at once from one process were discovered as 11; spaced broadcasts all were
 BROADCAST_SPACING_S = 0.25
-READ_WORKERS = 2
+# reader processes: each costs a Python with librealsense (2-4 s of CPU to start); one reads a position of
+# a few cameras in about a second, two pay off from a PC's worth of cameras up (several hosts start at once)
+READ_WORKERS_MAX = 2
+CAMERAS_PER_READER = 4
 SWITCH_TIMEOUT_S = 30.0  # reading a position takes about a second; a publisher stuck this long has failed
 
 
@@ -146,7 +152,6 @@ class PlaybackHost:
         self.library = PositionLibrary(self.recordings, chosen, self.fps, pool)
         self.servers: dict[str, DdsCameraServer] = {}
         self.publisher: PlaybackPublisher | None = None
-        self.current: str | None = None
         self._switch_lock = threading.Lock()
 
     def _publish(self, serial: str, frame: ServedFrame) -> None:
@@ -168,7 +173,6 @@ class PlaybackHost:
         self._warn_slow_images()
         self.publisher = PlaybackPublisher(list(self.servers), self.fps, self._publish)
         self.publisher.start(position)
-        self.current = first
         self._report(first, position)
         self.output.say(f"serving {first}")
         self._prefetch_after(first)
@@ -198,7 +202,6 @@ class PlaybackHost:
             self._report(name, position)
             if not self.publisher.switch(position, SWITCH_TIMEOUT_S):
                 raise CameraError(f"the publishing loop stopped: {self.publisher.error!r}")
-            self.current = name
             self.output.say(f"serving {name}")
             self._prefetch_after(name)
 
@@ -218,7 +221,8 @@ def run_playback_host(root: Path, serials: Sequence[str] | None = None, domain: 
     """
     output = output or HostOutput()
     stop = StopSignal.install()
-    pool = IsolatedPool(READ_WORKERS)
+    cameras = len(serials) if serials else CAMERAS_PER_READER * READ_WORKERS_MAX
+    pool = IsolatedPool(min(READ_WORKERS_MAX, -(-cameras // CAMERAS_PER_READER)))
     host = None
     try:
         host = PlaybackHost(root, serials, domain, fps, output, pool)
@@ -228,7 +232,7 @@ def run_playback_host(root: Path, serials: Sequence[str] | None = None, domain: 
         def handle(line: str) -> None:
             try:
                 host.switch(line)
-            except CameraError as error:
+            except Exception as error:  # the host must not serve on with a dead command reader
                 failure.append(error)
                 stop.event.set()
 
@@ -245,4 +249,43 @@ def run_playback_host(root: Path, serials: Sequence[str] | None = None, domain: 
         if host is not None:
             host.stop()
         pool.shutdown(wait=False)
+        stop.restore()
+
+
+def device_profile(booth: Path | None, fps: int | None) -> StreamProfile:
+    """The profile a device host streams: ``booth``'s ``[capture]`` (or the defaults), at ``fps`` if given."""
+    profile = capture_settings(load_booth_config(booth)).profile if booth is not None else StreamProfile()
+    return dataclasses.replace(profile, fps=check_fps(fps)) if fps is not None else profile
+
+
+def run_device_host(serials: Sequence[str] | None = None, domain: int = DEFAULT_DOMAIN, booth: Path | None = None,
+                    fps: int | None = None, source_domain: int | None = None,
+                    output: HostOutput | None = None) -> int:
+    """Run ``booth camera-host --devices`` until SIGTERM or SIGINT: this host's USB cameras (or, with
+    ``source_domain``, the cameras DDS domain ``source_domain`` lists) served on ``domain`` at the profile of
+    ``booth`` (a booth.toml; default 848x480 at 30 fps). Cameras that leave are disconnected and cameras
+    that (re)appear are served, while the host runs. Raises a CameraError naming the domain, file or
+    cameras when nothing can be served."""
+    output = output or HostOutput()
+    profile = device_profile(booth, fps)
+    domain = check_domain(domain, "--domain")
+    if source_domain is not None and check_domain(source_domain, "--source-dds-domain") == domain:
+        raise DdsError(f"--source-dds-domain {source_domain} is the domain served: a relay would serve itself")
+    stop = StopSignal.install()
+    host = None
+    try:
+        participant = Participant(domain, "devices")
+        host = DeviceHost(serials, participant.handle, profile, source_domain, output.warn)
+        servers = host.open_all(host.wait_for_cameras())
+        broadcast_all(servers)
+        output.say("ready")
+        supervisor = threading.Thread(target=host.supervise, args=(stop.event,), name="camera-host-supervisor",
+                                      daemon=True)
+        supervisor.start()
+        stop.event.wait()
+        supervisor.join(timeout=5)
+        return 0
+    finally:
+        if host is not None:
+            host.close()
         stop.restore()

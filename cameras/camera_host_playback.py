@@ -14,6 +14,8 @@ most half a frame period). Frame numbers count served framesets per camera, from
 
 from __future__ import annotations
 
+import functools
+import os
 import threading
 import time
 from collections import OrderedDict
@@ -35,6 +37,29 @@ CACHED_POSITIONS = 3  # the position served, the one prefetched and the one befo
 NS_PER_MS = 1_000_000
 NS_PER_S = 1_000_000_000
 MAX_CATCH_UP_TICKS = 1  # a host that fell behind skips ticks rather than sending a burst
+PARENT_POLL_S = 1.0  # how often a reader process checks that its host still runs
+
+
+@functools.cache
+def _end_with_parent() -> None:
+    """Started once in each reader process: end the process when the host that spawned it is gone.
+
+    A host ended by SIGKILL (tests do it; so does the OOM killer) cannot stop its readers, which
+    otherwise wait for work for ever, each holding a copy of librealsense."""
+    parent = os.getppid()
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(PARENT_POLL_S)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="parent-watch", daemon=True).start()
+
+
+def read_for_host(path: Path) -> Recording:
+    """:func:`cameras.playback.read_recording` in a reader process that ends with its host."""
+    _end_with_parent()
+    return read_recording(path)
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -102,7 +127,7 @@ class PositionLibrary:
 
     def _read(self, paths: Sequence[Path]) -> list[Recording | BaseException]:
         with self._pool_lock:
-            return self._pool.map(read_recording, [(path,) for path in paths])
+            return self._pool.map(read_for_host, [(path,) for path in paths])
 
     def describe(self) -> dict[str, ServedCamera]:
         """Each camera as its first recording (in position order) describes it; raises RecordingError
@@ -116,18 +141,26 @@ class PositionLibrary:
         if silent:
             raise RecordingError(f"{self.recordings.root}: camera {silent[0]} has no recording in any position")
         paths = [first[serial] for serial in self.serials]
-        for serial, result in zip(self.serials, self._read(paths), strict=True):
+        read = dict(zip(self.serials, self._read(paths), strict=True))
+        for serial, result in read.items():
             if isinstance(result, BaseException):
                 raise RecordingError(f"{first[serial]}: cannot be served: {result}") from result
             self.cameras[serial] = ServedCamera.of_recording(result, self.fps)
+        # what was read of the first position is that position's frames: it need not be read again
+        name = self.names[0]
+        files = self.recordings.positions[name]
+        done: Future[Position] = Future()
+        done.set_result(self._position(name, {serial: read[serial] for serial in self.serials
+                                              if first[serial] == files.get(serial)}))
+        with self._loads_lock:
+            self._loads[name] = done
         return self.cameras
 
-    def _load(self, name: str) -> Position:
+    def _position(self, name: str, read: dict[str, Recording | BaseException]) -> Position:
+        """Position ``name`` from its recordings as read (``{serial: Recording or the error reading it}``)."""
         files = self.recordings.positions[name]
-        present = [serial for serial in self.serials if serial in files]
-        results = self._read([files[serial] for serial in present])
         position: Position = {serial: f"has no recording at {name}" for serial in self.serials}
-        for serial, result in zip(present, results, strict=True):
+        for serial, result in read.items():
             if isinstance(result, BaseException):
                 position[serial] = f"{files[serial]} cannot be read: {result}"
                 continue
@@ -135,6 +168,12 @@ class PositionLibrary:
             position[serial] = (f"{files[serial]}: {mismatch}" if mismatch
                                 else PositionFrames.of_recording(result, self.fps))
         return position
+
+    def _load(self, name: str) -> Position:
+        files = self.recordings.positions[name]
+        present = [serial for serial in self.serials if serial in files]
+        return self._position(name, dict(zip(present, self._read([files[serial] for serial in present]),
+                                             strict=True)))
 
     def _future(self, name: str) -> Future[Position]:
         if name not in self.recordings.positions:

@@ -75,10 +75,6 @@ CAPTURE_FAILED = ProblemType(
     "capture-failed", 503, "Capture failed",
     "The capture could not start, or no camera delivered frames (the detail says why, per camera). Check the "
     "cameras on the booth page and capture again.")
-PREVIEW_BUSY = ProblemType(
-    "preview-busy", 503, "Cameras busy",
-    "The live booth's cameras are in use (a capture, or another camera's preview) and this camera has no earlier "
-    "frame to show. Ask again after `Retry-After` seconds.")
 CAMERA_UNAVAILABLE = ProblemType(
     "camera-unavailable", 503, "Cameras unavailable",
     "The camera layer failed (the camera process is down or restarting, or the booth is closed). It recovers by "
@@ -97,7 +93,7 @@ STORAGE_ERROR = ProblemType(
 
 PROBLEM_TYPES: tuple[ProblemType, ...] = (
     UNAUTHENTICATED, FORBIDDEN, CROSS_ORIGIN, BAD_HOST, NOT_FOUND, CONFLICT, CAPTURE_BUSY, HEIGHT_UNAVAILABLE,
-    IDEMPOTENCY_MISMATCH, UNKNOWN_METHOD, INVALID_REQUEST, BODY_TOO_LARGE, CAPTURE_FAILED, PREVIEW_BUSY,
+    IDEMPOTENCY_MISMATCH, UNKNOWN_METHOD, INVALID_REQUEST, BODY_TOO_LARGE, CAPTURE_FAILED,
     CAMERA_UNAVAILABLE, INSUFFICIENT_STORAGE, PUBLISH_FAILED, STORAGE_ERROR,
 )
 BY_SLUG = {problem.slug: problem for problem in PROBLEM_TYPES}

@@ -20,7 +20,6 @@ from service.errors import (
     CaptureBusyError,
     CaptureFailedError,
     IdempotencyMismatchError,
-    PreviewBusyError,
 )
 from service.problem_types import BLANK, ProblemType
 from service.publishing import PublishError
@@ -42,7 +41,6 @@ ERROR_PROBLEMS: dict[type[Exception], ProblemType] = {
     IdempotencyMismatchError: kinds.IDEMPOTENCY_MISMATCH,
     UnknownMethodError: kinds.UNKNOWN_METHOD,
     CaptureFailedError: kinds.CAPTURE_FAILED,
-    PreviewBusyError: kinds.PREVIEW_BUSY,
     CameraError: kinds.CAMERA_UNAVAILABLE,
     CaptureStorageError: kinds.INSUFFICIENT_STORAGE,
     PublishError: kinds.PUBLISH_FAILED,
@@ -74,8 +72,6 @@ async def _domain_error(request: Request, error: Exception) -> JSONResponse:
     kind = problem_of(error) or HTTPStatus.INTERNAL_SERVER_ERROR
     headers = {"WWW-Authenticate": "Bearer"} if kind is kinds.UNAUTHENTICATED else None
     extra = None
-    if isinstance(error, PreviewBusyError):
-        headers = {"Retry-After": str(error.retry_after_s)}
     if isinstance(error, CaptureStorageError):
         extra = {"folder": str(error.folder), "free_bytes": error.free_bytes, "needed_bytes": error.needed_bytes}
     return problem(kind, str(error), request.url.path, headers, extra)

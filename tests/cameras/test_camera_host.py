@@ -18,13 +18,16 @@ import numpy as np
 import pytest
 
 from cameras.bag_writer import write_bag
+from cameras.camera_host_devices import DeviceHost
+from cameras.camera_host_server import pyrealdds
 from cameras.dds import DdsError, check_domain, dds_context_settings, is_dds_device, open_dds_context, wait_for_devices
+from cameras.interface import StreamProfile
 from cameras.playback import extrinsic, intrinsics_of, read_recording
 from cameras.recording import Recording
 from cameras.recording_set import open_recording_set
 from cameras.synth import synthesize
 from service.cli import main
-from tests.dds_booth import HostError, camera_hosts, domain_in_use, free_domain
+from tests.dds_booth import HostError, HostProcess, camera_hosts, domain_in_use, free_domain
 
 SEED = 5
 FPS = 15
@@ -301,3 +304,121 @@ def test_bad_input_is_a_clear_error_naming_it(tmp_path: Path, booth_set: Path,
     damaged = first / f"{open_recording_set(broken).booth.serials[0]}.bag"
     damaged.write_bytes(b"not a rosbag" * 100)
     assert str(damaged) in _fails(capsys, "--playback", str(broken), "--domain", str(free_domain()))
+
+
+@pytest.fixture(scope="module")
+def relay_booth(tmp_path_factory: pytest.TempPathFactory, booth_set: Path, recordings: dict) -> Path:
+    """A booth.toml whose capture profile is the recordings' (424x240 at FPS)."""
+    sample = next(iter(next(iter(recordings.values())).values()))
+    depth, color = sample.depth_intrinsics, sample.color_intrinsics
+    path = tmp_path_factory.mktemp("relay") / "booth.toml"
+    path.write_text((booth_set / "booth.toml").read_text(encoding="utf-8") + (
+        f"\n[capture]\ndepth_width = {depth.width}\ndepth_height = {depth.height}\n"
+        f"color_width = {color.width}\ncolor_height = {color.height}\nfps = {FPS}\n"), encoding="utf-8")
+    return path
+
+
+def test_a_relay_serves_another_domains_cameras_exactly(hosts: Any, domain: int, devices: dict[str, Any],
+                                                       relay_booth: Path, recordings: dict) -> None:
+    rs = _rs()
+    serials = list(devices)[:2]
+    first = _positions(recordings)[0]
+    hosts.switch(first)
+    served = free_domain()
+    context = open_dds_context(served)
+    relay = HostProcess(["--devices", "--source-dds-domain", str(domain), "--domain", str(served), "--booth",
+                         str(relay_booth), "--serials", ",".join(serials)], "relay")
+    try:
+        relay.start()
+        relayed = wait_for_devices(context, serials)
+        for serial, device in relayed.items():
+            recording = recordings[first][serial]
+            assert is_dds_device(device)
+            assert device.get_info(rs.camera_info.name) == recording.device.name
+            assert device.get_info(rs.camera_info.firmware_version) == recording.device.firmware
+            profiles = _profiles(device)
+            assert intrinsics_of(profiles["Depth"]) == recording.depth_intrinsics
+            assert intrinsics_of(profiles["Color"]) == recording.color_intrinsics
+            np.testing.assert_allclose(extrinsic(profiles["Depth"], profiles["Color"]), recording.color_from_depth,
+                                       atol=1e-7)
+            assert device.first_depth_sensor().get_depth_scale() == pytest.approx(recording.depth_scale, rel=1e-7)
+        serial = serials[0]
+        recording = recordings[first][serial]
+        stream = Stream(context, serial)
+        try:
+            frames = stream.frames(6)
+            counter = stream.pipeline.wait_for_frames(FRAME_WAIT_MS).get_depth_frame()
+            assert counter.get_frame_metadata(rs.frame_metadata_value.frame_counter) == counter.get_frame_number()
+        finally:
+            stream.close()
+        for depth, color, _, _, timestamp_domain in frames:
+            index = _index_of(depth, list(recording.depth.images))
+            assert index is not None
+            assert np.array_equal(color, recording.frames()[index].color_rgb)
+            assert timestamp_domain == rs.timestamp_domain.system_time  # the upstream host's clock, passed on
+        numbers = [number for _, _, number, _, _ in frames]
+        assert all(b > a for a, b in itertools.pairwise(numbers))
+
+        # a relay asked for a profile the cameras lack names them and what they offer
+        wrong = HostProcess(["--devices", "--source-dds-domain", str(domain), "--domain", str(free_domain()),
+                             "--serials", serial], "wrong-profile relay")
+        with pytest.raises(HostError, match=rf"camera {serial}: has no depth z16 848x480@30 \(it offers "
+                                            rf"{recording.depth_intrinsics.width}x"):
+            wrong.start()
+        wrong.end()
+
+        # the upstream host goes: the relay drops its cameras; it comes back: they are served again
+        hosts.kill(0, signal.SIGTERM)
+        _wait_listed(context, serials, listed=False)
+        hosts.restart(0)
+        _wait_listed(context, serials, listed=True)
+        stream = Stream(context, serial)
+        try:
+            assert _index_of(stream.frames(2)[-1][0], list(recording.depth.images)) is not None
+        finally:
+            stream.close()
+        assert f"camera {serial} left DDS domain {domain}" in relay.stderr()
+    finally:
+        relay.end()
+
+
+def _wait_listed(context: Any, serials: list[str], listed: bool) -> None:
+    rs = _rs()
+    deadline = time.monotonic() + GONE_TIMEOUT_S + 15.0  # a restart reads its recordings before it broadcasts
+    while True:
+        present = {d.get_info(rs.camera_info.serial_number) for d in context.query_devices()}
+        if all((serial in present) == listed for serial in serials):
+            return
+        assert time.monotonic() < deadline, f"cameras {serials} {'never listed' if listed else 'still listed'}"
+        time.sleep(0.2)
+
+
+def test_a_device_host_names_the_cameras_it_cannot_find(capsys: pytest.CaptureFixture[str]) -> None:
+    participant = pyrealdds().participant()
+    served = free_domain()
+    participant.init(served, "booth-tests")
+    warnings: list[str] = []
+    host = DeviceHost(["123456789012"], participant, StreamProfile(), free_domain(), warnings.append)
+    with pytest.raises(DdsError, match="cameras 123456789012: not found on DDS domain"):
+        host.wait_for_cameras(timeout_s=1.0)
+    host.close()
+    assert "serve itself" in _fails(capsys, "--devices", "--source-dds-domain", "150", "--domain", "150")
+    assert "go with --devices" in _fails(capsys, "--playback", "x", "--source-dds-domain", "150")
+
+
+@pytest.mark.parametrize("fast", [True, False])
+def test_an_image_message_holds_exactly_the_pixels_given(fast: bool, rng: np.random.Generator) -> None:
+    from cameras.camera_host_server import _ImageBuffer  # noqa: PLC0415 - the one private piece worth its own test
+
+    dds = pyrealdds()
+    for shape, dtype in (((240, 424), np.uint16), ((240, 424, 3), np.uint8)):
+        buffer = _ImageBuffer(dds, shape[1], shape[0], 1 if len(shape) == 2 else 3, np.dtype(dtype))
+        assert buffer.fast  # pyrealdds 2.59 exposes the message's own buffer
+        if not fast:
+            buffer._address = None
+        for _ in range(2):  # the second fill must replace the first
+            image = rng.integers(0, np.iinfo(dtype).max, shape, dtype=dtype)
+            message = buffer.fill(image, dds.time.from_ns(123))
+            assert np.array_equal(np.frombuffer(message.data, dtype).reshape(shape), image)
+        with pytest.raises(DdsError, match="where the stream serves"):
+            buffer.fill(image[:10], dds.time.from_ns(1))
