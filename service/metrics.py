@@ -157,7 +157,7 @@ class ServiceCollector(Collector):
         info.add_metric([], {"version": _package_version(), "booth": context.backend.name})
         yield info
         health = context.backend.health()
-        resets = {serial: resets_today(context.backend.inner, serial) for serial in health}
+        resets = {serial: resets_today(context.backend, serial) for serial in health}
         yield from camera_metrics(health, resets, self.clock())
         yield from calibration_metrics(context)
         yield from nightly_metrics(context.store.nights())

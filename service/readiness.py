@@ -82,7 +82,7 @@ def _task_check(name: CheckName, tasks: Sequence[asyncio.Task[None]], task_name:
 
 
 def _camera_check(context: ServiceContext) -> Check:
-    alive = camera_process_alive(context.backend.inner)
+    alive = camera_process_alive(context.backend)
     if alive is None:
         return Check(CheckName.CAMERA_PROCESS, True, f"the {context.backend.name} booth needs no camera process", True)
     if not alive:
