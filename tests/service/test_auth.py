@@ -37,6 +37,8 @@ ROUTES: list[tuple[str, str, str, dict | None]] = [
     ("GET", f"/api/calibrations/{VERSION}/report", "reader", None),
     ("GET", f"/api/calibrations/{VERSION}/residuals", "reader", None),
     ("GET", f"/api/calibrations/{VERSION}/cloud", "reader", None),
+    ("GET", f"/api/extrinsics/{VERSION}/open3d", "reader", None),
+    ("GET", f"/api/calibrations/{VERSION}/scan.ply", "operator", None),
     ("POST", f"/api/extrinsics/{VERSION}/activate", "operator", None),
     ("GET", "/api/cameras", "operator", None),
     ("GET", f"/api/cameras/{SERIAL}/preview", "operator", None),
