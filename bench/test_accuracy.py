@@ -163,7 +163,7 @@ def perfect_observation(
         distortion = bias * (1 + smooth_error_field(coeffs, u, v)) * booth_factor
         planes.append(_perfect_plane(plane, camera_from_world, world_planes, intrinsics, distortion))
     return replace(
-        observation, camera_from_cube=pose, faces=(faces[0], faces[1], faces[2]), scene_planes=tuple(planes)
+        observation, camera_from_cube=pose, faces=tuple(faces), scene_planes=tuple(planes)
     )
 
 

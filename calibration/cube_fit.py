@@ -1,6 +1,6 @@
-"""The cube model (paper, section 3.4, regression): three exactly orthogonal faces of known size.
+"""The cube model (paper, section 3.4, regression): exactly orthogonal faces of known size.
 
-The three extracted planes give a first rotation (the nearest rotation to their normals, ordered
+The extracted planes give a first rotation (the nearest rotation to their normals, ordered
 right-handed) and a first centre (each face plane lies half an edge from the centre). A small
 robust least-squares problem over the rotation vector and the centre then minimises every face
 point's distance to its model face plane, ``n_k . x = n_k . c + edge / 2``. Points that the fitted
@@ -8,10 +8,28 @@ model says cannot be on the cube (too far from their face plane, or outside the 
 rod and column touch the cube and pass the colour and depth tests) are dropped and the model is
 fitted once more.
 
-The face order follows ``CubeObservation``: the visible faces are the cube's +x, +y, +z faces.
-Which physical face gets which label is arbitrary up to the cube's symmetries; here +z is the
-face whose normal is most nearly along the camera's vertical image axis (usually the top or
-bottom face), and +x, +y are the other two in the order that makes the frame right-handed.
+The face order follows ``CubeObservation``: the visible faces are the cube's +x, +y, +z faces,
+the first as many as were seen. Which physical face gets which label is arbitrary up to the
+cube's symmetries; with three faces +z is the face whose normal is most nearly along the camera's
+vertical image axis (usually the top or bottom face), and +x, +y are the other two in the order
+that makes the frame right-handed; with two, +z (their shared edge) points up the image.
+
+Partial views (a camera level with the cube sees two side faces; an occluder may leave one).
+Two orthogonal planes fix the rotation and the centre across their shared edge; the planes say
+nothing about where along that edge the cube sits. Both faces are ``edge_m`` squares that end
+where the cube ends, at its silhouette against the background, and segmentation takes the same
+few pixels off both ends (its border erosion and the depth-edge pixel: ``outline_inset_px``), so
+the points' extent along the edge is centred on the cube's centre: the midpoint of the trimmed
+extent (the same share trimmed at both ends keeps the midpoint of any distribution symmetric
+about the centre) gives that component. Its 1-sigma is a third of the mean point spacing (which
+end pixel survives erosion), combined with any shortfall of the extent that the inset does not
+explain; a shortfall of more than ``outline_cut_spacings`` point spacings means something in
+front (an occluder, the image border) cut the outline, and the component is left unmeasured
+(sigma inf). Measured on the virtual booth's level middle row (quick, 424 x 240, 4.2 mm point
+spacing): the along-edge error was 0.47 mm RMS, below the 1.4 mm sigma. One plane fixes its
+normal and the centre's distance along it; the rest of a one-face pose comes from the face's
+outline (the rotation about the normal that makes its trimmed bounding box smallest, the box's
+centre) as a rough placeholder only.
 """
 
 from __future__ import annotations
@@ -25,13 +43,22 @@ from scipy.spatial.transform import Rotation
 
 from calibration.errors import CalibrationError
 from calibration.faces import FaceExtraction, PlaneFit, fit_plane
-from calibration.observation import CUBE_EDGE_M, FACE_NORMALS_CUBE, CubeObservation, FacePlane, RejectedObservation
+from calibration.observation import (
+    CUBE_EDGE_M,
+    FACE_NORMALS_CUBE,
+    MAX_VISIBLE_FACES,
+    CubeObservation,
+    FacePlane,
+    RejectedObservation,
+)
 from calibration.transforms import apply_transform, make_transform
 
-VISIBLE_FACES = 3  # a camera sees at most three faces of a cube, and needs all three
+VISIBLE_FACES = MAX_VISIBLE_FACES  # a camera sees at most three faces of a cube
 CAMERA_VERTICAL = np.array([0.0, 1.0, 0.0])  # image rows run along the camera's y axis
 SMALL_ANGLE_RAD = 1e-8  # below this the left Jacobian's series is exact to double precision
 ROBUST_LOSSES = ("linear", "soft_l1", "huber", "cauchy", "arctan")  # what scipy's least_squares offers
+OUTLINE_ANGLES = 90  # one-degree steps over the quarter turn that tells a square's orientation
+OUTLINE_SPACING_SIGMAS = 3.0  # the outline's midpoint is known to a third of a point spacing (see _outline_along_edge)
 
 
 @dataclass(frozen=True, slots=True)
@@ -49,11 +76,19 @@ class CubeFitParams:
     max_rms_m: float = 0.006  # a cube model this far from its points is the wrong object or a bad depth map
     quality_rms_m: float = 0.003  # point-to-model RMS at which the residual term of quality halves
     quality_face_points: int = 1000  # per-face point count above which more points do not add quality
+    min_visible_faces: int = 1  # fewer faces than this is a rejection; 3 restores the paper's rule
+    outline_trim: float = 0.01  # share of a face's points trimmed at each end of its outline (stray edge points)
+    # Pixels a face loses at each end of its outline: segmentation's border erosion (2 px) and the
+    # depth-edge pixel (see ``calibration.features``, which sets it from the segmentation).
+    outline_inset_px: float = 3.0
+    # An extent shorter than the edge by this many point spacings more than the inset explains was
+    # cut off by something in front (or the image border).
+    outline_cut_spacings: float = 4.0
 
     def __post_init__(self) -> None:
         if self.min_points < 1 or self.min_face_points < 1:
             raise CalibrationError("cube fit: min_points and min_face_points must be >= 1")
-        for name in ("robust_scale_m", "outlier_distance_m", "max_rms_m", "quality_rms_m"):
+        for name in ("robust_scale_m", "outlier_distance_m", "max_rms_m", "quality_rms_m", "outline_cut_spacings"):
             if not getattr(self, name) > 0:
                 raise CalibrationError(f"cube fit: {name}={getattr(self, name)} must be > 0")
         if self.robust_loss not in ROBUST_LOSSES:
@@ -62,12 +97,19 @@ class CubeFitParams:
             )
         if not 0 < self.max_orthogonality_error_deg < 45:
             raise CalibrationError(f"cube fit: max_orthogonality_error_deg={self.max_orthogonality_error_deg}")
+        if not 1 <= self.min_visible_faces <= VISIBLE_FACES:
+            raise CalibrationError(f"cube fit: min_visible_faces={self.min_visible_faces} must be 1, 2 or 3")
+        if not 0 <= self.outline_trim < 0.25:
+            raise CalibrationError(f"cube fit: outline_trim={self.outline_trim} must be in [0, 0.25)")
+        if not self.outline_inset_px >= 0:
+            raise CalibrationError(f"cube fit: outline_inset_px={self.outline_inset_px} must be >= 0")
 
 
 @dataclass(frozen=True, slots=True, eq=False)
 class CubeFitReport:
     """A cube fit with what it did: the ``result``, the face points dropped as not-on-the-cube
-    (tripod, flying pixels), and the worst angle error in degrees of the unconstrained planes."""
+    (tripod, flying pixels), and the worst angle error in degrees of the unconstrained planes
+    (nan with one face)."""
 
     result: CubeObservation | RejectedObservation
     outliers_removed: int
@@ -87,6 +129,22 @@ def order_right_handed(planes: Sequence[PlaneFit]) -> tuple[PlaneFit, PlaneFit, 
     return first, second, top
 
 
+def order_faces(planes: Sequence[PlaneFit]) -> tuple[PlaneFit, ...]:
+    """One to three planes as the cube's first faces (+x, +y, +z): three as
+    :func:`order_right_handed`; two so that their shared edge ``n_x x n_y`` (+z) points up the
+    image (against the camera's y axis); one as it is."""
+    if len(planes) == VISIBLE_FACES:
+        return order_right_handed(planes)
+    if len(planes) == VISIBLE_FACES - 1:
+        first, second = planes
+        if np.cross(first.normal, second.normal) @ CAMERA_VERTICAL > 0:
+            first, second = second, first
+        return first, second
+    if len(planes) == 1:
+        return (planes[0],)
+    raise CalibrationError(f"cube fit: need 1 to {VISIBLE_FACES} planes, got {len(planes)}")
+
+
 def nearest_rotation(matrix: np.ndarray) -> np.ndarray:
     """The rotation (3, 3) nearest to ``matrix`` (3, 3) in the Frobenius norm (SVD projection)."""
     u, _, vt = np.linalg.svd(matrix)
@@ -94,7 +152,10 @@ def nearest_rotation(matrix: np.ndarray) -> np.ndarray:
 
 
 def orthogonality_error_deg(normals: np.ndarray) -> tuple[float, float]:
-    """Worst deviation from 90 deg among pairs of normals (K, 3), and that pair's angle, in degrees."""
+    """Worst deviation from 90 deg among pairs of normals (K, 3), and that pair's angle, in degrees;
+    nan for a single normal."""
+    if len(normals) < 2:
+        return float("nan"), float("nan")
     cosines = np.clip(normals @ normals.T, -1.0, 1.0)
     rows, cols = np.triu_indices(len(normals), k=1)
     angles = np.degrees(np.arccos(cosines[rows, cols]))
@@ -102,11 +163,31 @@ def orthogonality_error_deg(normals: np.ndarray) -> tuple[float, float]:
     return float(abs(angles[worst] - 90.0)), float(angles[worst])
 
 
-def _initial_pose(faces: tuple[PlaneFit, PlaneFit, PlaneFit], edge_m: float) -> tuple[np.ndarray, np.ndarray]:
-    rotation = nearest_rotation(np.column_stack([face.normal for face in faces]))
-    # Face k's plane is n_k . x = n_k . c + edge / 2 and n_k . x = n_k . centroid_k, so R^T c = d - edge / 2.
-    offsets = np.array([face.normal @ face.centroid for face in faces])
-    return rotation, rotation @ (offsets - edge_m / 2)
+def _unit(vector: np.ndarray) -> np.ndarray:
+    return vector / np.linalg.norm(vector)
+
+
+def _rotation_from_normals(normals: Sequence[np.ndarray]) -> np.ndarray:
+    """The rotation (3, 3) whose first columns are nearest the given face normals (1 to 3)."""
+    if len(normals) == VISIBLE_FACES:
+        return nearest_rotation(np.column_stack(normals))
+    if len(normals) == VISIBLE_FACES - 1:
+        return nearest_rotation(np.column_stack([*normals, _unit(np.cross(*normals))]))
+    # One face: its in-plane axes start from the image's horizontal; the outline turns them.
+    x = _unit(normals[0])
+    y = np.cross(x, CAMERA_VERTICAL)
+    y = _unit(y if np.linalg.norm(y) > SMALL_ANGLE_RAD else np.cross(x, [1.0, 0.0, 0.0]))
+    return np.column_stack([x, y, np.cross(x, y)])
+
+
+def _initial_pose(faces: Sequence[PlaneFit], edge_m: float) -> tuple[np.ndarray, np.ndarray]:
+    rotation = _rotation_from_normals([face.normal for face in faces])
+    # Face k's plane is n_k . x = n_k . c + edge / 2 and n_k . x = n_k . centroid_k, so (R^T c)_k = d_k - edge / 2.
+    # Along the axes no face fixes, start at the faces' mean centroid (the outline refines it).
+    local = np.mean([face.centroid for face in faces], axis=0) @ rotation
+    for k, face in enumerate(faces):
+        local[k] = face.normal @ face.centroid - edge_m / 2
+    return rotation, rotation @ local
 
 
 def _face_residuals(points: np.ndarray, normal: np.ndarray, centre: np.ndarray, edge_m: float) -> np.ndarray:
@@ -150,7 +231,11 @@ def _jacobian(points: Sequence[np.ndarray], rotvec: np.ndarray, rotation: np.nda
 def _solve(
     points: Sequence[np.ndarray], rotation: np.ndarray, centre: np.ndarray, edge_m: float, params: CubeFitParams
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Robust least squares over a rotation-vector correction ``w`` of ``rotation`` (R = exp(w) R0) and the centre."""
+    """Robust least squares over a rotation-vector correction ``w`` of ``rotation`` (R = exp(w) R0) and the centre.
+
+    With fewer than three faces the planes leave some directions free (the Jacobian has a null
+    space); LSMR's steps have no component there, so those stay where they started.
+    """
 
     def unpack(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         return Rotation.from_rotvec(x[:3]).as_matrix() @ rotation, x[3:]
@@ -168,6 +253,73 @@ def _solve(
     return unpack(solution.x)
 
 
+def _trimmed_span(values: np.ndarray, trim: float) -> tuple[float, float]:
+    """Midpoint and length of the range of ``values`` (M,) with ``trim`` of them cut at each end,
+    the length scaled back to the whole range (exact for evenly spread values)."""
+    low, high = np.quantile(values, [trim, 1.0 - trim])
+    return float((low + high) / 2), float((high - low) / (1.0 - 2.0 * trim))
+
+
+def _outline_along_edge(
+    points: Sequence[np.ndarray], rotation: np.ndarray, centre: np.ndarray, edge_m: float, params: CubeFitParams
+) -> tuple[np.ndarray, float]:
+    """Two faces: the centre (3,) moved along their shared edge (+z) to the middle of their
+    outline, and that component's 1-sigma in metres (inf when the outline is cut off).
+
+    The sigma: a third of the mean point spacing (which pixel at either end survives erosion:
+    each end is uniform over one spacing, so the midpoint's sigma is a fifth of it; a third
+    leaves room for the two ends' spacings differing), combined with any shortfall of the extent
+    beyond what the inset explains (shared unequally between the ends: at worst uniformly).
+    """
+    axis = rotation[:, 2]
+    midpoints, lengths, spacings, counts = [], [], [], []
+    for k, face in enumerate(points):
+        local = (face - centre) @ rotation
+        midpoint, length = _trimmed_span(local[:, 2], params.outline_trim)
+        _, width = _trimmed_span(local[:, 1 - k], params.outline_trim)  # the face's other in-plane axis
+        midpoints.append(midpoint)
+        lengths.append(length)
+        spacings.append(np.sqrt(max(length * width, 0.0) / len(face)))
+        counts.append(len(face))
+    weights = np.array(counts, dtype=np.float64) / sum(counts)
+    moved = centre + float(weights @ midpoints) * axis
+    spacing = float(weights @ spacings)
+    unexplained = max(0.0, edge_m - min(lengths) - 2 * params.outline_inset_px * spacing)
+    if unexplained > params.outline_cut_spacings * spacing:
+        return moved, float("inf")
+    return moved, float(np.hypot(spacing / OUTLINE_SPACING_SIGMAS, unexplained / np.sqrt(12.0)))
+
+
+def _outline_of_face(
+    points: np.ndarray, rotation: np.ndarray, centre: np.ndarray, trim: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """One face: the rotation turned about its normal (+x) to the square's orientation (the
+    smallest trimmed bounding box) and the centre moved to the box's middle."""
+    local = (points - centre) @ rotation[:, 1:]  # in-plane coordinates (M, 2)
+    angles = np.radians(np.arange(OUTLINE_ANGLES))
+    directions = np.stack([np.cos(angles), np.sin(angles)])  # (2, A); the box's other side is a quarter turn on
+    along, across = local @ directions, local @ np.stack([-directions[1], directions[0]])
+    low, high = np.quantile(np.stack([along, across]), [trim, 1.0 - trim], axis=1)  # (2, 2, A)
+    best = angles[int(np.argmin(np.prod(high - low, axis=0)))]
+    rotation = Rotation.from_rotvec(rotation[:, 0] * best).as_matrix() @ rotation
+    local = (points - centre) @ rotation[:, 1:]
+    middle = np.array([_trimmed_span(local[:, j], trim)[0] for j in range(2)])
+    return rotation, centre + rotation[:, 1:] @ middle
+
+
+def _outline(
+    points: Sequence[np.ndarray], rotation: np.ndarray, centre: np.ndarray, edge_m: float, params: CubeFitParams
+) -> tuple[np.ndarray, np.ndarray, float]:
+    """The pose's components no plane fixes, from the faces' outline, and the edge-centre sigma."""
+    if len(points) == VISIBLE_FACES:
+        return rotation, centre, 0.0
+    if len(points) == VISIBLE_FACES - 1:
+        centre, sigma = _outline_along_edge(points, rotation, centre, edge_m, params)
+        return rotation, centre, sigma
+    rotation, centre = _outline_of_face(points[0], rotation, centre, params.outline_trim)
+    return rotation, centre, float("inf")
+
+
 def _on_cube(
     points: np.ndarray, face: int, rotation: np.ndarray, centre: np.ndarray, edge_m: float, params: CubeFitParams
 ) -> np.ndarray:
@@ -180,17 +332,20 @@ def _on_cube(
 
 
 def _quality(rms_m: float, orthogonality_deg: float, face_counts: Sequence[int], params: CubeFitParams) -> float:
-    """Product of three terms in [0, 1]: residual, orthogonality of the free planes, point support."""
+    """Product of four terms in [0, 1]: residual, orthogonality of the free planes, point support
+    and the share of the three faces seen."""
     residual = 1.0 / (1.0 + (rms_m / params.quality_rms_m) ** 2)
-    orthogonality = max(0.0, 1.0 - orthogonality_deg / params.max_orthogonality_error_deg)
+    orthogonality = 1.0 if np.isnan(orthogonality_deg) else max(
+        0.0, 1.0 - orthogonality_deg / params.max_orthogonality_error_deg
+    )
     support = min(1.0, min(face_counts) / params.quality_face_points)
-    return float(residual * orthogonality * support)
+    return float(residual * orthogonality * support * len(face_counts) / VISIBLE_FACES)
 
 
-def _visible_faces_reason(count: int) -> str:
+def _visible_faces_reason(count: int, params: CubeFitParams) -> str:
     if count == 0:
-        return "no cube faces found"
-    return f"only {count} face{'s' if count != 1 else ''} visible"
+        return f"no cube faces found (none with {params.min_face_points} points or more)"
+    return f"only {count} face{'s' if count != 1 else ''} visible (need {params.min_visible_faces})"
 
 
 def fit_cube_report(
@@ -212,24 +367,30 @@ def fit_cube_report(
     total = sum(len(plane.points) for plane in planes)
     if total < params.min_points:
         return reject(f"too few cube points ({total} < {params.min_points})")
-    visible = [plane for plane in planes if len(plane.points) >= params.min_face_points]
-    if len(visible) < VISIBLE_FACES:
-        return reject(_visible_faces_reason(len(visible)))
-    ordered = order_right_handed(visible[:VISIBLE_FACES])
+    visible = [plane for plane in planes if len(plane.points) >= params.min_face_points][:VISIBLE_FACES]
+    if len(visible) < params.min_visible_faces or not visible:
+        return reject(_visible_faces_reason(len(visible), params))
+    ordered = order_faces(visible)
     initial_error, initial_angle = orthogonality_error_deg(np.array([face.normal for face in ordered]))
     initially_skewed = initial_error > params.max_orthogonality_error_deg
     not_orthogonal = f"faces not orthogonal (angle {initial_angle:.1f} deg)"
+    if initially_skewed and len(ordered) < VISIBLE_FACES:
+        return reject(not_orthogonal, 0, initial_error)  # no third face to say which of them is wrong
 
-    # Fit, drop what the model rules out (tripod, flying pixels), refit once.
+    # Fit, place the components no plane fixes by the outline, drop what the model rules out
+    # (tripod, flying pixels), refit once.
     face_points = [face.points for face in ordered]
     rotation, centre = _solve(face_points, *_initial_pose(ordered, edge_m), edge_m, params)
+    rotation, centre, _ = _outline(face_points, rotation, centre, edge_m, params)
     kept = [points[_on_cube(points, k, rotation, centre, edge_m, params)] for k, points in enumerate(face_points)]
     removed = total - sum(len(points) for points in kept)
     supported = sum(len(points) >= params.min_face_points for points in kept)
-    if supported < VISIBLE_FACES:
-        return reject(not_orthogonal if initially_skewed else _visible_faces_reason(supported), removed, initial_error)
+    if supported < len(ordered):
+        return reject(not_orthogonal if initially_skewed else _visible_faces_reason(supported, params), removed,
+                      initial_error)
     if removed:
         rotation, centre = _solve(kept, rotation, centre, edge_m, params)
+    rotation, centre, edge_sigma = _outline(kept, rotation, centre, edge_m, params)
 
     # Orthogonality is judged on the free planes of the points the model kept: a rod lying along
     # a face tilts that face's first plane, and is gone now.
@@ -249,10 +410,11 @@ def fit_cube_report(
         serial=serial,
         position=position,
         camera_from_cube=make_transform(rotation, centre),
-        faces=(faces_fitted[0], faces_fitted[1], faces_fitted[2]),
+        faces=faces_fitted,
         edge_m=edge_m,
         rms_m=rms,
         quality=_quality(rms, orthogonality, [len(points) for points in kept], params),
+        edge_centre_sigma_m=edge_sigma,
     )
     return CubeFitReport(observation, removed, orthogonality)
 
@@ -264,13 +426,14 @@ def fit_cube(
     edge_m: float = CUBE_EDGE_M,
     params: CubeFitParams | None = None,
 ) -> CubeObservation | RejectedObservation:
-    """Fit a cube of edge ``edge_m`` metres with exactly orthogonal faces to three extracted planes.
+    """Fit a cube of edge ``edge_m`` metres with exactly orthogonal faces to one to three extracted planes.
 
-    Returns the :class:`CubeObservation` (``camera_from_cube`` (4, 4), faces +x, +y, +z with the
-    model normals, observed centroids (3,) and points (M, 3) metres, point-to-model RMS) or a
-    :class:`RejectedObservation` whose reason a user can act on ("too few cube points (812 <
-    1500)", "only 2 faces visible", "faces not orthogonal (angle 71.3 deg)", "fit residual too
-    large (9.2 mm)").
+    Returns the :class:`CubeObservation` (``camera_from_cube`` (4, 4), faces +x, +y, +z (the first
+    as many as were seen) with the model normals, observed centroids (3,) and points (M, 3)
+    metres, point-to-model RMS; with two faces ``edge_centre_sigma_m`` from the outline, see the
+    module docstring) or a :class:`RejectedObservation` whose reason a user can act on ("too few
+    cube points (812 < 1500)", "no cube faces found (none with 150 points or more)", "faces not
+    orthogonal (angle 71.3 deg)", "fit residual too large (9.2 mm)").
     """
     return fit_cube_report(faces, serial, position, edge_m, params).result
 

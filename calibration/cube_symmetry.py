@@ -9,6 +9,13 @@ and yaw each time. (Positions that differ only by height and yaw about one verti
 
 Convention: a symmetry index ``k`` for an observation means ``camera_from_cube @ S_k`` is the pose
 in the common labelling, where ``S_k = cube_rotations()[k]`` acts in the cube frame.
+
+Partial observations (one or two faces, see ``calibration.observation``) have the same 24-fold
+ambiguity. A two-face pose is measured in all but one direction, which the outline gives, so it
+takes part in the consistency search like a full one. A one-face pose is right only in its face's
+normal: its symmetry is resolved against a cube pose other cameras fixed (:func:`resolve_against`),
+which names the face correctly however its placeholder turns about that normal, since any turn
+below 45 deg leaves the face's own symmetries nearest.
 """
 
 from __future__ import annotations
@@ -178,6 +185,24 @@ def resolve_labelling(reference_from_cubes: np.ndarray, anchor: int = 0) -> np.n
     return indices
 
 
+def resolve_against(reference_from_cube: np.ndarray, reference_from_observed: np.ndarray) -> np.ndarray:
+    """Symmetry indices (N,) that bring observed cube poses (N, 4, 4), mapped into the reference
+    frame, to the labelling of a known ``reference_from_cube`` (4, 4): index k for pose i means
+    ``reference_from_observed[i] @ S_k ~ reference_from_cube``."""
+    indices, _ = nearest_symmetry(np.swapaxes(reference_from_observed[:, :3, :3], 1, 2) @ reference_from_cube[:3, :3])
+    return indices
+
+
+def mean_pose(poses: np.ndarray) -> np.ndarray:
+    """Chordal mean (4, 4) of poses (N, 4, 4) already in one labelling: the rotation nearest the
+    sum of the rotations, the mean translation."""
+    u, _, vt = np.linalg.svd(poses[:, :3, :3].sum(axis=0))
+    mean = np.eye(4)
+    mean[:3, :3] = u @ np.diag([1.0, 1.0, np.sign(np.linalg.det(u @ vt))]) @ vt
+    mean[:3, 3] = poses[:, :3, 3].mean(axis=0)
+    return mean
+
+
 def model_faces(camera_from_cubes: np.ndarray, edges_m: np.ndarray | float) -> tuple[np.ndarray, np.ndarray]:
     """Model face centres (N, 6, 3) in metres and outward normals (N, 6, 3) of N cube poses (N, 4, 4).
 
@@ -193,7 +218,8 @@ def visible_face_indices(symmetry_index: int) -> np.ndarray:
     """Where an observation's +x, +y, +z faces land among the six faces (3,) after its symmetry.
 
     Indices into ``FACE_NORMALS_CUBE`` / ``CubeObservation.face_centres`` order (+x, -x, +y, -y, +z,
-    -z) of the common labelling, for an observation resolved with ``symmetry_index``.
+    -z) of the common labelling, for an observation resolved with ``symmetry_index``; an
+    observation with fewer faces uses the first ``len(faces)``.
     """
     # A face with normal e_i in the observation's labelling has normal S^T e_i in the common one.
     normals_common = cube_rotations()[symmetry_index].T
@@ -209,8 +235,9 @@ def resolve_observation_symmetries(
 
     Observations of cameras missing from ``reference_from_camera`` (4, 4 transforms) are skipped.
     At each position the anchor is the first camera in ``camera_order`` that saw it (the booth
-    reference when it did), so ``T_reference_from_camera @ camera_from_cube @ S_k`` is the same cube
-    pose for all cameras at that position.
+    reference when it did) among those with the most faces (a one-face pose is only a placeholder
+    about its normal), so ``T_reference_from_camera @ camera_from_cube @ S_k`` is the same cube pose
+    for all cameras at that position.
     """
     rank = {serial: i for i, serial in enumerate(camera_order)}
     by_position: dict[str, list[CubeObservation]] = {}
@@ -221,6 +248,7 @@ def resolve_observation_symmetries(
     for position, group in by_position.items():
         group.sort(key=lambda observation: rank[observation.serial])
         poses = np.array([reference_from_camera[o.serial] @ o.camera_from_cube for o in group])
-        for observation, index in zip(group, resolve_labelling(poses), strict=True):
+        anchor = max(range(len(group)), key=lambda i: (len(group[i].faces), -i))
+        for observation, index in zip(group, resolve_labelling(poses, anchor), strict=True):
             resolved[(observation.serial, position)] = int(index)
     return resolved

@@ -187,7 +187,7 @@ def _refit(
     scatters = np.array([scatter for _, _, scatter in moments])
     affine = np.zeros((len(moments), POSE_ENTRIES + 1, 3))
     for _ in range(REFIT_ITERATIONS):
-        normals = rotation.T  # face k's outward normal is column k
+        normals = rotation.T[: len(moments)]  # face k's outward normal is column k (one to three faces)
         offsets = centroids - centre
         # A point's row [d r / d w, d r / d c, r] is affine in its offset e from its face's centroid,
         # A e + mean, so a face's rows add up to A scatter A^T + count mean mean^T: no pass over points.
@@ -198,7 +198,9 @@ def _refit(
             [np.cross(normals, offsets), -normals, np.einsum("ki,ki->k", normals, offsets) - edge_m / 2]
         )
         gram = (affine @ scatters @ affine.transpose(0, 2, 1)).sum(axis=0) + means.T @ (counts[:, None] * means)
-        step = -np.linalg.solve(gram[:POSE_ENTRIES, :POSE_ENTRIES], gram[:POSE_ENTRIES, POSE_ENTRIES])
+        # lstsq, not solve: with one or two faces the planes leave directions free (a singular gram),
+        # and the minimum-norm step keeps the pose there as it was.
+        step = -np.linalg.lstsq(gram[:POSE_ENTRIES, :POSE_ENTRIES], gram[:POSE_ENTRIES, POSE_ENTRIES], rcond=None)[0]
         rotation = exp_so3(step[None, :3])[0] @ rotation
         centre = centre + step[3:]
     return make_transform(rotation, centre)
@@ -242,4 +244,4 @@ def _with_faces(
         normal = directions[:, 0] if directions[:, 0] @ face.normal > 0 else -directions[:, 0]
         rms = float(np.sqrt(max(variances[0], 0.0) / count))
         planes.append(FacePlane(normal=normal, centroid=centroid, points=face_points, rms_m=rms))
-    return replace(observation, camera_from_cube=camera_from_cube, faces=(planes[0], planes[1], planes[2]))
+    return replace(observation, camera_from_cube=camera_from_cube, faces=tuple(planes))

@@ -2,6 +2,9 @@
 
 median depth over the burst -> segmentation -> point cloud with normals -> faces -> cube model,
 then the scene's large planes (floor, walls) outside the cube, which the global solve also uses.
+A camera that sees only one or two of the cube's faces (level with it, or partly hidden) gives a
+partial observation (``CubeObservation.complete`` is False), which the calibration uses where
+other cameras fix the cube.
 Bad data is an outcome, not an error: every way the cube can be missing or unusable ends in a
 :class:`RejectedObservation` whose reason an operator can act on.
 """
@@ -25,6 +28,7 @@ from calibration.segmentation import CubeMask, SegmentationParams, segment_cube
 from calibration.stopwatch import Stopwatch
 
 UNKNOWN_SERIAL = ""  # the serial of an observation made from no frames at all
+DEPTH_EDGE_PX = 1  # segmentation also drops the pixel on each depth discontinuity, the cube's silhouette
 PLANES_STREAM = 1  # second random stream of an observation's seed: plane sampling apart from face clustering
 
 
@@ -73,6 +77,13 @@ def _color_frame(frames: Sequence[RGBDFrame]) -> RGBDFrame:
     return with_color[len(with_color) // 2]
 
 
+def _cube_params(params: FeatureParams) -> CubeFitParams:
+    """The cube fit's parameters with the outline inset the segmentation leaves (its erosion and
+    the silhouette's depth-edge pixel), which a partial view's centre along its edge depends on."""
+    inset = params.segmentation.border_erosion_px + DEPTH_EDGE_PX
+    return dataclasses.replace(params.cube, outline_inset_px=float(inset))
+
+
 def observe_cube_with_diagnostics(
     frames: Sequence[RGBDFrame],
     position: str,
@@ -110,7 +121,7 @@ def observe_cube_with_diagnostics(
             return reject(f"too few cube points ({len(cloud)} < {params.cube.min_points})", mask=mask, cloud=cloud)
         faces = extract_faces(cloud.points, cloud.normals, params.faces, np.random.default_rng(seed))
         watch.lap("faces")
-        report = fit_cube_report(faces, serial, position, edge_m, params.cube)
+        report = fit_cube_report(faces, serial, position, edge_m, _cube_params(params))
         watch.lap("cube")
         result = report.result
         if isinstance(result, CubeObservation):

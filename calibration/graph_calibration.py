@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import itertools
 from collections import Counter
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Collection, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -25,8 +25,12 @@ from scipy.spatial.transform import Rotation
 from calibration.cube_symmetry import (
     consistent_relative_pose,
     cube_rotations,
+    mean_pose,
     model_faces,
+    resolve_against,
+    resolve_labelling,
     score_relative_pose,
+    symmetry_transforms,
 )
 from calibration.errors import CalibrationError
 from calibration.metrics import (
@@ -56,6 +60,7 @@ from calibration.result import (
 from calibration.transforms import check_transform, invert_transform
 
 METHOD = "paper"
+CUBE_POSES_STAGE = "cube_poses"  # the link of a camera placed on the cube poses, from the booth reference
 LOCAL_OPTIMISATION_ROUNDS = 5  # refit-and-rescore rounds after RANSAC; inlier sets settle in 1-2
 # Dijkstra treats zero weights as missing edges; noise-free edges can score exactly zero.
 EDGE_WEIGHT_FLOOR = 1e-12
@@ -209,6 +214,23 @@ def estimate_edge(
         return EdgeEstimate(a, b, shared, (), reason=f"only {len(shared)} shared positions (need {params.min_inliers})")
     a_from_cubes, edges_m = _stack([observations_a[p] for p in shared])
     b_from_cubes, _ = _stack([observations_b[p] for p in shared])
+    return estimate_from_poses(a, b, shared, a_from_cubes, b_from_cubes, edges_m, params, inter_row, rng)
+
+
+def estimate_from_poses(
+    a: str,
+    b: str,
+    shared: tuple[str, ...],
+    a_from_cubes: np.ndarray,
+    b_from_cubes: np.ndarray,
+    edges_m: np.ndarray,
+    params: GraphParams,
+    inter_row: bool,
+    rng: np.random.Generator,
+) -> EdgeEstimate:
+    """:func:`estimate_edge` on the cube poses (P, 4, 4) both sides saw at the ``shared`` positions
+    (P,), with the cube edges ``edges_m`` (P,); ``a`` may be the reference frame itself, its
+    poses the cube poses other cameras fixed (see :func:`place_through_cube_poses`)."""
     distance_threshold_m, angle_threshold_rad = params.thresholds(inter_row)
     seeds = None
     if len(shared) > params.max_iterations:
@@ -460,6 +482,13 @@ def _check_inputs(
     return layout, booth_reference
 
 
+def complete_views(
+    observations_by_camera: Mapping[str, Mapping[str, CubeObservation]],
+) -> dict[str, dict[str, CubeObservation]]:
+    """The same mapping (serial -> position -> observation) with only the three-face observations."""
+    return {s: {p: o for p, o in views.items() if o.complete} for s, views in observations_by_camera.items()}
+
+
 def sort_observations(
     observations: Iterable[CubeObservation], serials: Iterable[str]
 ) -> tuple[dict[str, dict[str, CubeObservation]], list[RejectedObservation]]:
@@ -517,11 +546,156 @@ def find_outliers(
 
 
 def _cube_pose(reconstruction: PositionReconstruction) -> CubePose:
-    rotation = Rotation.from_matrix(reconstruction.reference_from_cube[:, :3, :3]).mean().as_matrix()
+    """The mean of the position's complete views where it has any (a partial view's centre along
+    its edge comes from the outline), else of its two-face views."""
+    complete = np.array([o.complete for o in reconstruction.observations])
+    view = reconstruction.select(complete) if complete.any() else reconstruction
+    rotation = Rotation.from_matrix(view.reference_from_cube[:, :3, :3]).mean().as_matrix()
     pose = np.eye(4)
     pose[:3, :3] = rotation
-    pose[:3, 3] = reconstruction.reference_from_cube[:, :3, 3].mean(axis=0)
-    return CubePose(reconstruction.position, pose, reconstruction.serials)
+    pose[:3, 3] = view.reference_from_cube[:, :3, 3].mean(axis=0)
+    return CubePose(reconstruction.position, pose, view.serials)
+
+
+def known_cube_poses(
+    observations_by_camera: Mapping[str, Mapping[str, CubeObservation]],
+    transforms: Mapping[str, np.ndarray],
+    order: Sequence[str],
+    excluded: Collection[tuple[str, str]] = (),
+) -> dict[str, tuple[np.ndarray, float]]:
+    """Per position, the cube pose ``T_reference_from_cube`` (4, 4) that the placed cameras
+    (``transforms``) fix, and its edge in metres: the chordal mean of their observations with a
+    known pose (complete ones only where there are any), labelled as the first in ``order``.
+    ``excluded``: ``(serial, position)`` pairs to leave out (outliers)."""
+    by_position: dict[str, list[CubeObservation]] = {}
+    for serial in order:
+        if serial not in transforms:
+            continue
+        for position, observation in observations_by_camera.get(serial, {}).items():
+            if observation.pose_known and (serial, position) not in excluded:
+                by_position.setdefault(position, []).append(observation)
+    poses = {}
+    for position, group in by_position.items():
+        group = [o for o in group if o.complete] or group
+        placed = np.array([transforms[o.serial] @ o.camera_from_cube for o in group])
+        labelled = placed @ symmetry_transforms()[resolve_labelling(placed)]
+        poses[position] = (mean_pose(labelled), float(np.median([o.edge_m for o in group])))
+    return poses
+
+
+def _place_on_cubes(
+    reference: str,
+    serial: str,
+    observations: Mapping[str, CubeObservation],
+    cubes: Mapping[str, tuple[np.ndarray, float]],
+    params: GraphParams,
+    rng: np.random.Generator,
+) -> EdgeEstimate:
+    """``T_reference_from_camera`` of one camera from the cube poses the placed cameras fix (an
+    edge from the reference frame to the camera, RANSAC over the shared positions as for a pair)."""
+    own = {p: o for p, o in observations.items() if o.pose_known and p in cubes}
+    shared = tuple(sorted(own))
+    if len(shared) < params.min_inliers:
+        seen = sum(o.pose_known for o in observations.values())
+        reason = (
+            f"only {len(shared)} of its {seen} positions seen with two or three faces had the cube placed by "
+            f"calibrated cameras (need {params.min_inliers})"
+        )
+        return EdgeEstimate(reference, serial, shared, (), reason=reason)
+    reference_from_cubes = np.array([cubes[p][0] for p in shared])
+    camera_from_cubes, edges_m = _stack([own[p] for p in shared])
+    return estimate_from_poses(
+        reference, serial, shared, reference_from_cubes, camera_from_cubes, edges_m, params, True, rng
+    )
+
+
+def place_through_cube_poses(
+    observations_by_camera: Mapping[str, Mapping[str, CubeObservation]],
+    transforms: Mapping[str, np.ndarray],
+    order: Sequence[str],
+    params: GraphParams,
+    excluded: Collection[tuple[str, str]] = (),
+) -> tuple[dict[str, np.ndarray], dict[str, EdgeEstimate]]:
+    """Place the cameras the row chains left out on the cube poses the placed cameras fix.
+
+    ``transforms``: ``T_reference_from_camera`` (4, 4) of the cameras placed so far (the
+    reference ``order[0]`` among them); every other camera of ``order`` with observations is
+    placed, like one end of a camera pair, on the positions where its cube (two or three faces)
+    and the placed cameras' cube are both known: so through any calibrated camera of any row. Each
+    round recomputes the cube poses with the cameras placed in the last, until no more can be
+    placed. Returns all transforms, and the estimate of each camera tried (its ``reason`` says why
+    an unusable one failed; a usable one's ``outliers`` are positions RANSAC dropped).
+    """
+    placed = dict(transforms)
+    estimates: dict[str, EdgeEstimate] = {}
+    rng = np.random.default_rng(params.seed)
+    pending = [s for s in order if s not in placed and observations_by_camera.get(s)]
+    while pending:
+        cubes = known_cube_poses(observations_by_camera, placed, order, excluded)
+        for serial in pending:
+            estimates[serial] = _place_on_cubes(order[0], serial, observations_by_camera[serial], cubes, params, rng)
+        newly = [serial for serial in pending if estimates[serial].usable]
+        if not newly:
+            break
+        for serial in newly:
+            placed[serial] = estimates[serial].transform(order[0], serial)
+        pending = [serial for serial in pending if serial not in newly]
+    return placed, estimates
+
+
+def partial_outliers(
+    observations_by_camera: Mapping[str, Mapping[str, CubeObservation]],
+    transforms: Mapping[str, np.ndarray],
+    order: Sequence[str],
+    params: GraphParams,
+    excluded: Collection[tuple[str, str]] = (),
+) -> list[OutlierObservation]:
+    """Partial observations of placed cameras that disagree with the cube their position's
+    complete observations fix, by more than the inter-row thresholds.
+
+    A two-face view is compared as a pose (cube centre, rotation); a one-face view by its plane:
+    the angle of its normal to the nearest model face and its offset from that face's plane. A
+    green patch that is not the cube (a towel, a box) seen as one face lands far from every face.
+    """
+    cubes = known_cube_poses(complete_views(observations_by_camera), transforms, order, excluded)
+    distance_limit_m, angle_limit_rad = params.thresholds(inter_row=True)
+    outliers = []
+    for serial in order:
+        if serial not in transforms:
+            continue
+        for position, observation in observations_by_camera.get(serial, {}).items():
+            if observation.complete or position not in cubes or (serial, position) in excluded:
+                continue
+            cube, edge_m = cubes[position]
+            distance_m, angle_rad = _disagreement(observation, transforms[serial], cube, edge_m)
+            if distance_m > distance_limit_m or angle_rad > angle_limit_rad:
+                reason = (
+                    f"its {len(observation.faces)}-face view disagrees with the cube the complete views fix here "
+                    f"({distance_m * M_TO_MM:.1f} mm / {np.degrees(angle_rad):.2f} deg)"
+                )
+                outliers.append(
+                    OutlierObservation(serial, position, reason, distance_m * M_TO_MM, float(np.degrees(angle_rad)))
+                )
+    return outliers
+
+
+def _disagreement(
+    observation: CubeObservation, reference_from_camera: np.ndarray, cube: np.ndarray, edge_m: float
+) -> tuple[float, float]:
+    """Distance (m) and angle (rad) of a partial observation to a known cube pose (4, 4)."""
+    if observation.pose_known:
+        pose = observation.camera_from_cube[None]
+        _, distances, angles = score_relative_pose(reference_from_camera, cube[None], pose)
+        return float(distances[0]), float(angles[0])
+    centres, normals = model_faces(cube[None], edge_m)
+    distance, angle = 0.0, 0.0
+    for face in observation.faces:
+        normal = reference_from_camera[:3, :3] @ face.normal
+        centroid = reference_from_camera[:3, :3] @ face.centroid + reference_from_camera[:3, 3]
+        nearest = int(np.argmax(normals[0] @ normal))
+        angle = max(angle, float(np.arccos(np.clip(normals[0, nearest] @ normal, -1.0, 1.0))))
+        distance = max(distance, abs(float(normals[0, nearest] @ (centroid - centres[0, nearest]))))
+    return distance, angle
 
 
 def _unlinked_row_reason(
@@ -606,13 +780,31 @@ def calibrate_paper(
     layout, booth_reference = _check_inputs(rows, reference, depth_scale)
     order = [booth_reference, *(serial for row in layout for serial in row if serial != booth_reference)]
     by_camera, own_rejections = sort_observations(observations, order)
-    edges = build_edges(by_camera, layout, params)
-    transforms, reasons, links, row_references = _solve(layout, booth_reference, by_camera, edges)
-    outliers = [o for o in find_outliers(by_camera, edges) if o.serial in transforms]
+    # The paper's row chains on complete views, then every camera they left out on the cube poses.
+    complete = complete_views(by_camera)
+    edges = build_edges(complete, layout, params)
+    transforms, reasons, links, row_references = _solve(layout, booth_reference, complete, edges)
+    outliers = [o for o in find_outliers(complete, edges) if o.serial in transforms]
+    if not transforms and any(o.pose_known for o in by_camera[booth_reference].values()):
+        transforms = {booth_reference: np.eye(4)}
+        reasons = {s: f"the reference camera {booth_reference} saw no position with three faces" for s in order[1:]}
+    transforms, placements = place_through_cube_poses(
+        by_camera, transforms, order, params, {(o.serial, o.position) for o in outliers}
+    )
+    for serial, placement in placements.items():
+        if placement.usable:
+            links.append(placement.link(CUBE_POSES_STAGE, booth_reference, serial))
+            reasons.pop(serial, None)
+            outliers.extend(_placement_outliers(placement))
+        else:
+            earlier = reasons.get(serial, "not reached by the calibration graph")
+            reasons[serial] = f"{earlier}; nor on the cube poses of the calibrated cameras: {placement.reason}"
+    outliers.extend(partial_outliers(by_camera, transforms, order, params, {(o.serial, o.position) for o in outliers}))
     excluded = {(o.serial, o.position) for o in outliers}
     valid = [o for by_position in by_camera.values() for o in by_position.values()]
-    reconstructions = reconstruct_positions(valid, transforms, order)
+    reconstructions = reconstruct_positions([o for o in valid if o.pose_known], transforms, order)
     inlier_views = [r.select(np.array([(s, r.position) not in excluded for s in r.serials])) for r in reconstructions]
+    cube_poses = tuple(_cube_pose(view) for view in inlier_views if view.serials)
     return CalibrationResult(
         method=METHOD,
         reference_camera=booth_reference,
@@ -633,15 +825,46 @@ def calibrate_paper(
         metrics=table1_from_reconstructions(inlier_views, layout),
         links=tuple(links),
         row_references=tuple(row_references),
-        symmetries=tuple(
-            ResolvedSymmetry(serial, r.position, int(index))
-            for r in reconstructions
-            for serial, index in zip(r.serials, r.symmetries, strict=True)
+        symmetries=(
+            *(
+                ResolvedSymmetry(serial, r.position, int(index))
+                for r in reconstructions
+                for serial, index in zip(r.serials, r.symmetries, strict=True)
+            ),
+            *_face_symmetries([o for o in valid if not o.pose_known], transforms, cube_poses),
         ),
-        cube_poses=tuple(_cube_pose(view) for view in inlier_views if view.serials),
+        cube_poses=cube_poses,
         positions=tuple(sorted({o.position for o in valid})),
         edge_m=float(np.median([o.edge_m for o in valid])) if valid else CUBE_EDGE_M,
     )
+
+
+def _placement_outliers(placement: EdgeEstimate) -> list[OutlierObservation]:
+    """The positions RANSAC dropped while placing a camera on the cube poses."""
+    outliers = []
+    for position in placement.outliers:
+        k = placement.shared.index(position)
+        distance_mm, angle_deg = float(placement.distances_m[k] * M_TO_MM), float(np.degrees(placement.angles_rad[k]))
+        reason = (
+            f"placing the camera on the calibrated cameras' cube poses, RANSAC dropped it "
+            f"(disagreement {distance_mm:.1f} mm / {angle_deg:.2f} deg)"
+        )
+        outliers.append(OutlierObservation(placement.b, position, reason, distance_mm, angle_deg))
+    return outliers
+
+
+def _face_symmetries(
+    observations: Sequence[CubeObservation], transforms: Mapping[str, np.ndarray], cube_poses: Sequence[CubePose]
+) -> list[ResolvedSymmetry]:
+    """Symmetries of the observations whose pose is known only through their planes (one face, or
+    two with a cut outline), resolved against the cube pose of their position."""
+    cubes = {pose.position: pose.T_reference_from_cube for pose in cube_poses}
+    usable = [o for o in observations if o.serial in transforms and o.position in cubes]
+    symmetries = []
+    for o in usable:
+        index = resolve_against(cubes[o.position], (transforms[o.serial] @ o.camera_from_cube)[None])[0]
+        symmetries.append(ResolvedSymmetry(o.serial, o.position, int(index)))
+    return symmetries
 
 
 def _cameras(

@@ -179,7 +179,8 @@ def _merged_planes(reconstruction: PositionReconstruction, members: np.ndarray) 
     for i in np.flatnonzero(members):
         observation = reconstruction.observations[i]
         reference_from_cam = reconstruction.reference_from_camera[i]
-        for face, index in zip(observation.faces, visible_face_indices(int(reconstruction.symmetries[i])), strict=True):
+        faces = visible_face_indices(int(reconstruction.symmetries[i]))[: len(observation.faces)]
+        for face, index in zip(observation.faces, faces, strict=True):
             points.setdefault(int(index), []).append(apply_transform(reference_from_cam, face.points))
     planes = {}
     for index, chunks in points.items():

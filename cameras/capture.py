@@ -98,7 +98,8 @@ class SummaryLevel(StrEnum):
 class CameraSummary:
     """One camera's part of a capture. ``depth_fill_rate`` is the share of depth pixels with a
     measurement (0-1, mean over the burst); ``cube_seen`` / ``three_faces`` are None when the summary
-    level did not check them; ``note`` says why the cube was not seen; ``error`` why the camera failed."""
+    level did not check them; ``note`` says why the cube was not seen (or that only part of it was);
+    ``error`` why the camera failed."""
 
     serial: str
     path: Path | None
@@ -313,9 +314,18 @@ def summarise(recording: Recording, path: Path, level: SummaryLevel, params: Fea
     except CalibrationError as error:
         return _with(base, cube_seen=False, three_faces=False, note=str(error))
     seen = diagnostics.mask is not None and diagnostics.mask.found
-    if isinstance(diagnostics.result, CubeObservation):
-        return _with(base, cube_seen=True, three_faces=True)
+    result = diagnostics.result
+    if isinstance(result, CubeObservation):
+        return _with(base, cube_seen=True, three_faces=result.complete,
+                     note="" if result.complete else partial_view_note(result))
     return _with(base, cube_seen=seen, three_faces=False, note=diagnostics.result.reason)
+
+
+def partial_view_note(observation: CubeObservation) -> str:
+    """What a camera that saw fewer than three faces contributes, for the operator."""
+    count = len(observation.faces)
+    return (f"only {count} face{'s' if count > 1 else ''} seen: a partial view, used where other cameras "
+            "fix the cube at this position")
 
 
 def _with(summary: CameraSummary, **changes: object) -> CameraSummary:

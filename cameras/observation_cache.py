@@ -43,14 +43,13 @@ from calibration.scene_planes import ScenePlane
 from cameras.recording import Recording
 
 CACHE_SUFFIX = ".features.npz"
-FORMAT = 1  # bump when the file's layout changes
+FORMAT = 2  # bump when the file's layout changes (2: one to three faces, the edge-centre sigma)
 # The modules whose code decides what feature extraction produces: a change in any invalidates caches.
 EXTRACTION_MODULES = (
     "calibration.camera_model", "calibration.cube_fit", "calibration.faces", "calibration.features",
     "calibration.observation", "calibration.point_cloud", "calibration.rgbd", "calibration.scene_planes",
     "calibration.segmentation",
 )
-FACE_COUNT = 3
 SEED_HEX_DIGITS = 16  # 64 bits of the digest seed the extraction
 
 Observation = CubeObservation | RejectedObservation
@@ -162,6 +161,7 @@ def _encode(result: Observation) -> tuple[dict[str, np.ndarray], dict[str, Any]]
         arrays |= {f"plane{index}_normal": plane.normal, f"plane{index}_points": plane.points,
                    f"plane{index}_pixels": plane.pixels}
     meta |= {"edge_m": result.edge_m, "rms_m": result.rms_m, "quality": result.quality,
+             "edge_centre_sigma_m": result.edge_centre_sigma_m,
              "face_rms_m": [face.rms_m for face in result.faces],
              "planes": [{"offset_m": p.offset_m, "rms_m": p.rms_m, "inliers": p.inliers} for p in result.scene_planes]}
     return arrays, meta
@@ -174,7 +174,7 @@ def _decode(meta: dict[str, Any], arrays: dict[str, np.ndarray], position: str) 
     faces = tuple(
         FacePlane(_array(arrays, f"face{i}_normal", (3,)), _array(arrays, f"face{i}_centroid", (3,)),
                   _array(arrays, f"face{i}_points", (-1, 3)), float(meta["face_rms_m"][i]))
-        for i in range(FACE_COUNT)
+        for i in range(len(meta["face_rms_m"]))
     )
     planes = tuple(
         ScenePlane(_array(arrays, f"plane{i}_normal", (3,)), float(plane["offset_m"]),
@@ -182,8 +182,9 @@ def _decode(meta: dict[str, Any], arrays: dict[str, np.ndarray], position: str) 
                    float(plane["rms_m"]), int(plane["inliers"]))
         for i, plane in enumerate(meta["planes"])
     )
-    return CubeObservation(serial, position, _array(arrays, "camera_from_cube", (4, 4)), faces,  # type: ignore[arg-type]
-                           float(meta["edge_m"]), float(meta["rms_m"]), float(meta["quality"]), planes)
+    return CubeObservation(serial, position, _array(arrays, "camera_from_cube", (4, 4)), faces,
+                           float(meta["edge_m"]), float(meta["rms_m"]), float(meta["quality"]), planes,
+                           float(meta["edge_centre_sigma_m"]))
 
 
 def _array(arrays: dict[str, np.ndarray], name: str, shape: tuple[int, ...]) -> np.ndarray:

@@ -50,6 +50,7 @@ from cameras.capture import (
     discard_position,
     ensure_session,
     free_bytes,
+    partial_view_note,
     recover_session,
 )
 from cameras.errors import CameraError, CaptureError
@@ -239,9 +240,12 @@ def render_preview(frame: RGBDFrame, params: FeatureParams, edge_m: float) -> Pr
         image[region] = (image[region] * (1 - MASK_ALPHA) + tint * MASK_ALPHA).astype(np.uint8)
         contours, _ = cv2.findContours(region.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
         cv2.drawContours(image, contours, -1, MASK_COLOUR_RGB, 2)
-    three = diagnostics is not None and isinstance(diagnostics.result, CubeObservation)
-    if diagnostics is not None:
-        note = "" if three else getattr(diagnostics.result, "reason", "")
+    result = diagnostics.result if diagnostics is not None else None
+    three = isinstance(result, CubeObservation) and result.complete
+    if isinstance(result, CubeObservation):
+        note = "" if three else partial_view_note(result)
+    elif result is not None:
+        note = result.reason
     ok, encoded = cv2.imencode(".jpg", cv2.cvtColor(image, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])
     if not ok:
         raise CaptureFailedError(f"camera {frame.serial}: the preview could not be encoded")
