@@ -21,6 +21,7 @@ from cameras.errors import ScenarioError
 SCENARIO_DIR = Path(__file__).parent / "scenarios"
 SCENARIO_SUFFIXES = (".toml", ".json")
 PILLARS = 4  # the booth has one pillar per floor corner and one camera per pillar in each row
+CameraModel = Literal["D415", "D435"]
 MAX_BASE_DEPTH = 8  # ``base`` chains longer than this are surely a cycle
 
 
@@ -78,6 +79,73 @@ class Noise:
 
 
 @dataclass(frozen=True, slots=True)
+class DepthError:
+    """Depth-error shapes beyond the scale bias and the smooth cosine field of ``Noise`` (which is
+    the renderer's own shape). Each is a physical fault of a D4xx, drawn per camera from its
+    amplitude; all are off (0) by default. Amplitudes of the fields are the RMS over the depth
+    image of the relative error (0.001 = 0.1 % of depth, the order of a D4xx's non-flatness);
+    each field has zero mean over the image (its mean is the scale bias, kept apart).
+
+    ``disparity_offset_px``: a stereo disparity offset ``d`` per camera, magnitude drawn in
+    ``[a/2, a]`` px with a random sign: recorded ``z' = f B / (f B / z + d)`` with ``f`` the
+    depth focal length (px) and ``B`` the baseline, so the error grows as ``z^2`` (what the SDK's
+    Tare calibration fixes; real units are off by 0.02-0.1 px). ``tilt_rms``: a plane of depth
+    factor across the image in a random direction (a tilted imager or a warped baseline).
+    ``ripple_rms``: a sinusoid across the image, ``ripple_cycles`` (min, max) cycles over the
+    image's extent in a random direction, random phase. ``bowl_rms``: a factor growing with the
+    squared distance from a centre up to ``bowl_centre_offset`` x image width from the principal
+    point (random sign: bowl or dome; lens/imager curvature). ``pattern_rms``: a fixed
+    per-camera pattern, smoothed white noise whose autocorrelation is ``pattern_blob_px`` wide
+    at half maximum (blobs that size; the projector pattern and matching artefacts).
+    """
+
+    disparity_offset_px: float = 0.0
+    tilt_rms: float = 0.0
+    ripple_rms: float = 0.0
+    ripple_cycles: tuple[float, float] = (2.0, 4.0)
+    bowl_rms: float = 0.0
+    bowl_centre_offset: float = 0.25
+    pattern_rms: float = 0.0
+    pattern_blob_px: float = 15.0
+
+
+@dataclass(frozen=True, slots=True)
+class ColorEffects:
+    """What a real colour camera and real materials add to the renderer's linear, matte image; all
+    off by default.
+
+    ``srgb_gamma``: encode with the sRGB transfer curve (IEC 61966-2-1) before 8-bit quantisation,
+    as the camera's ISP does (the renderer is linear without it). ``auto_exposure``: per recording,
+    scale the exposure so the median luminance encodes to ``exposure_target`` (0..1; 0.5 matches
+    the real D435 recording), then clip at the sensor's full well. ``white_balance_mired``: each
+    camera's auto white balance misjudges the booth light (``light_cct_k``, kelvin) by a draw in
+    +- this many mired (1e6 / K), giving per-channel gains from the Planckian locus (a warm or
+    cool cast on grey). ``specular_strength``: the cube's paint is matte with shiny spots
+    (``gloss_spot_fraction`` of its surface; the rest a tenth as glossy): Blinn-Phong highlights
+    (exponent ``specular_exponent``) of the ceiling lamp and of an LED strip on every pillar, white,
+    added to the linear radiance (strength 1: a spot facing the lamp's mirror direction gets the
+    lamp's full diffuse irradiance on top). ``cube_albedo``: the cube's linear RGB reflectance
+    instead of the renderer's (0.18, 0.62, 0.22).
+    """
+
+    srgb_gamma: bool = False
+    auto_exposure: bool = False
+    exposure_target: float = 0.5
+    white_balance_mired: float = 0.0
+    light_cct_k: float = 4000.0
+    specular_strength: float = 0.0
+    specular_exponent: float = 150.0
+    gloss_spot_fraction: float = 0.25
+    cube_albedo: tuple[float, float, float] | None = None
+
+    @property
+    def any(self) -> bool:
+        """Whether any effect is on (off: the renderer's linear image, as before they existed)."""
+        return bool(self.srgb_gamma or self.auto_exposure or self.white_balance_mired or self.specular_strength
+                    or self.cube_albedo is not None)
+
+
+@dataclass(frozen=True, slots=True)
 class Perturbation:
     """How far each camera's mount is off its nominal pose: up to ``position_m`` per axis and a
     rotation of up to ``angle_deg`` about a random axis."""
@@ -128,11 +196,14 @@ class Scenario:
     """A complete virtual booth: layout, streams, faults and cube protocol. Metres and degrees.
 
     ``row_heights_m`` gives the camera height of each row, top row first; ``booth_size_m`` is the
-    (x, y) floor size between the pillars' centres.
+    (x, y) floor size between the pillars' centres. ``camera_model`` sets the device name, serial
+    prefix and stereo baseline (D415 55 mm, D435 50 mm); the streams' sizes and fields of view are
+    set in ``depth`` and ``color``.
     """
 
     name: str
     description: str
+    camera_model: CameraModel
     rows: int
     cameras_per_row: int
     row_heights_m: tuple[float, ...]
@@ -145,6 +216,8 @@ class Scenario:
     cube: Cube
     tripod: Tripod
     hard: HardExtras
+    depth_error: DepthError = DepthError()
+    color_effects: ColorEffects = ColorEffects()
 
     @property
     def positions_count(self) -> int:
@@ -197,6 +270,43 @@ class _NoiseModel(_Strict):
     color_gain_max: float = Field(ge=0, lt=0.5)
 
 
+class _DepthErrorModel(_Strict):
+    disparity_offset_px: float = Field(default=0.0, ge=0, le=1)
+    tilt_rms: float = Field(default=0.0, ge=0, lt=0.05)
+    ripple_rms: float = Field(default=0.0, ge=0, lt=0.05)
+    ripple_cycles: tuple[float, float] = (2.0, 4.0)
+    bowl_rms: float = Field(default=0.0, ge=0, lt=0.05)
+    bowl_centre_offset: float = Field(default=0.25, ge=0, le=0.5)
+    pattern_rms: float = Field(default=0.0, ge=0, lt=0.05)
+    pattern_blob_px: float = Field(default=15.0, ge=2, le=200)
+
+    @field_validator("ripple_cycles")
+    @classmethod
+    def _cycles(cls, cycles: tuple[float, float]) -> tuple[float, float]:
+        if not 0 < cycles[0] <= cycles[1] <= 50:
+            raise ValueError("must be (min, max) with 0 < min <= max <= 50")
+        return cycles
+
+
+class _ColorEffectsModel(_Strict):
+    srgb_gamma: bool = False
+    auto_exposure: bool = False
+    exposure_target: float = Field(default=0.5, gt=0, lt=1)
+    white_balance_mired: float = Field(default=0.0, ge=0, le=200)
+    light_cct_k: float = Field(default=4000.0, ge=2000, le=10000)
+    specular_strength: float = Field(default=0.0, ge=0, le=10)
+    specular_exponent: float = Field(default=150.0, ge=1, le=10000)
+    gloss_spot_fraction: float = Field(default=0.25, ge=0, le=1)
+    cube_albedo: tuple[float, float, float] | None = None
+
+    @field_validator("cube_albedo")
+    @classmethod
+    def _reflectance(cls, albedo: tuple[float, float, float] | None) -> tuple[float, float, float] | None:
+        if albedo is not None and not all(0 <= a <= 1 for a in albedo):
+            raise ValueError("each channel must be a reflectance in 0..1")
+        return albedo
+
+
 class _PerturbationModel(_Strict):
     position_m: float = Field(ge=0, lt=0.2)
     angle_deg: float = Field(ge=0, lt=15)
@@ -236,6 +346,7 @@ class _HardModel(_Strict):
 class _ScenarioModel(_Strict):
     name: str = Field(min_length=1)
     description: str = ""
+    camera_model: CameraModel = "D415"
     rows: int = Field(gt=0, lt=10)
     cameras_per_row: int
     row_heights_m: tuple[float, ...]
@@ -248,6 +359,8 @@ class _ScenarioModel(_Strict):
     cube: _CubeModel
     tripod: _TripodModel
     hard: _HardModel = _HardModel()
+    depth_error: _DepthErrorModel = _DepthErrorModel()
+    color_effects: _ColorEffectsModel = _ColorEffectsModel()
 
     @field_validator("cameras_per_row")
     @classmethod
@@ -381,6 +494,7 @@ def _to_scenario(model: _ScenarioModel) -> Scenario:
     return Scenario(
         name=model.name,
         description=model.description,
+        camera_model=model.camera_model,
         rows=model.rows,
         cameras_per_row=model.cameras_per_row,
         row_heights_m=tuple(model.row_heights_m),
@@ -401,4 +515,6 @@ def _to_scenario(model: _ScenarioModel) -> Scenario:
         cube=Cube(**model.cube.model_dump()),
         tripod=Tripod(**model.tripod.model_dump()),
         hard=HardExtras(**model.hard.model_dump()),
+        depth_error=DepthError(**model.depth_error.model_dump()),
+        color_effects=ColorEffects(**model.color_effects.model_dump()),
     )
