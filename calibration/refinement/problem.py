@@ -23,6 +23,7 @@ CAMERA_FIXED = 7  # a camera block's entries before its field: rotation (3), tra
 SCALE_ENTRY = 6  # index of the scale within a camera block
 PLANE_PARAMS = 3  # a shared plane's unknowns: two tangent turns of its normal (rad), then its offset (m)
 PLANE_TANGENTS = 2
+MAX_OUTLINE_WEIGHT = 10.0  # an outline counts at most like a point with a tenth of a point's noise
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -77,7 +78,8 @@ class Problem:
     ``image_sizes`` ((width, height), (0, 0) without intrinsics); ``positions``; the used
     ``observations`` with their camera and position index ``obs_camera``, ``obs_position`` (O,).
     Per point (N,): ``points`` (N, 3) metres in the camera frame, ``normals`` (N, 3) its face's
-    normal in the common cube labelling, ``half_edges`` (N,) metres, ``owner`` (N,) observation
+    normal in the common cube labelling (a two-face view's last row is its outline, see
+    :func:`outline_row`: the edge axis, scaled by its weight), ``half_edges`` (N,) metres, ``owner`` (N,) observation
     index, ``basis`` (N, K) the field's basis (zeros without intrinsics). ``field_free`` (C,) bool:
     whose field is solved. Starting values: ``camera_poses`` (C, 4, 4), ``cube_poses`` (P, 4, 4)
     ``T_reference_from_cube``, ``scales`` (C,), ``fields`` (C, K). ``prior_weight`` (metres) turns
@@ -319,6 +321,25 @@ def _plane_rows(
     )
 
 
+def outline_row(
+    observation: CubeObservation, symmetry: np.ndarray, params: RefinementParams
+) -> tuple[np.ndarray, np.ndarray] | None:
+    """A two-face view's one constraint its planes cannot give, as a face point row: (1, 3) point
+    and (1, 3) normal, or None for other views.
+
+    The planes of two faces leave the cube's centre free along their shared edge (the
+    observation's +z, ``S^T e_z = S[2]`` in the common labelling, ``symmetry`` the (3, 3) ``S``);
+    the outline fixed it (``calibration.cube_fit``). So the observed centre is a "point" whose
+    "normal" is that edge axis, with no half edge: its residual is the distance along the edge from
+    the model cube's centre, depth-corrected like any point. The normal's length weighs the row
+    as ``point_sigma_m / edge_centre_sigma_m`` (the residuals are linear in it).
+    """
+    if observation.complete or not observation.pose_known:
+        return None
+    weight = params.point_sigma_m / max(observation.edge_centre_sigma_m, params.point_sigma_m / MAX_OUTLINE_WEIGHT)
+    return observation.camera_from_cube[None, :3, 3], (symmetry[2] * weight)[None]
+
+
 def build_problem(
     observations: Sequence[CubeObservation],
     cameras: Mapping[str, CameraState],
@@ -367,6 +388,17 @@ def build_problem(
                 np.zeros((len(sample), terms))
                 if camera_intrinsics is None
                 else field_basis(normalised_pixels(camera_intrinsics, sample), params.field_order)
+            )
+        outline = outline_row(observation, rotation, params)
+        if outline is not None:  # a two-face view's centre along its edge: one more row of its run
+            points.append(outline[0])
+            normals.append(outline[1])
+            half_edges.append(np.zeros(1))
+            owner.append(np.full(1, index))
+            basis.append(
+                np.zeros((1, terms))
+                if camera_intrinsics is None
+                else field_basis(normalised_pixels(camera_intrinsics, outline[0]), params.field_order)
             )
     counts = {serial: sum(o.serial == serial for o in used) for serial in serials}
     free = np.array(
