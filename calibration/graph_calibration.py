@@ -61,6 +61,7 @@ from calibration.transforms import check_transform, invert_transform
 
 METHOD = "paper"
 CUBE_POSES_STAGE = "cube_poses"  # the link of a camera placed on the cube poses, from the booth reference
+MIN_PARTIAL_WITNESSES = 2  # two-face views that must agree on a cube before a third is judged by it
 LOCAL_OPTIMISATION_ROUNDS = 5  # refit-and-rescore rounds after RANSAC; inlier sets settle in 1-2
 # Dijkstra treats zero weights as missing edges; noise-free edges can score exactly zero.
 EDGE_WEIGHT_FLOOR = 1e-12
@@ -650,27 +651,37 @@ def partial_outliers(
     params: GraphParams,
     excluded: Collection[tuple[str, str]] = (),
 ) -> list[OutlierObservation]:
-    """Partial observations of placed cameras that disagree with the cube their position's
-    complete observations fix, by more than the inter-row thresholds.
+    """Partial observations of placed cameras that disagree, by more than the inter-row
+    thresholds, with the cube the other placed cameras fix at their position: their complete
+    views, or where there are none at least ``MIN_PARTIAL_WITNESSES`` two-face views.
 
-    A two-face view is compared as a pose (cube centre, rotation); a one-face view by its plane:
-    the angle of its normal to the nearest model face and its offset from that face's plane. A
-    green patch that is not the cube (a towel, a box) seen as one face lands far from every face.
+    A two-face view is compared as a pose (cube centre, rotation); a one-face view (or a two-face
+    one with a cut outline) by its planes: the angle of each normal to the nearest model face and
+    its offset from that face's plane. A green patch that is not the cube (a towel, a box) seen as
+    one face lands far from every face.
     """
-    cubes = known_cube_poses(complete_views(observations_by_camera), transforms, order, excluded)
     distance_limit_m, angle_limit_rad = params.thresholds(inter_row=True)
     outliers = []
     for serial in order:
         if serial not in transforms:
             continue
         for position, observation in observations_by_camera.get(serial, {}).items():
-            if observation.complete or position not in cubes or (serial, position) in excluded:
+            if observation.complete or (serial, position) in excluded:
                 continue
-            cube, edge_m = cubes[position]
-            distance_m, angle_rad = _disagreement(observation, transforms[serial], cube, edge_m)
+            witnesses = {s: {position: by_position[position]} for s, by_position in observations_by_camera.items()
+                         if s != serial and position in by_position and (s, position) not in excluded}
+            complete = complete_views(witnesses)
+            if not any(complete.values()):
+                if sum(o.pose_known for views in witnesses.values() for o in views.values()) < MIN_PARTIAL_WITNESSES:
+                    continue
+                complete = witnesses
+            cubes = known_cube_poses(complete, transforms, order)
+            if position not in cubes:
+                continue
+            distance_m, angle_rad = _disagreement(observation, transforms[serial], *cubes[position])
             if distance_m > distance_limit_m or angle_rad > angle_limit_rad:
                 reason = (
-                    f"its {len(observation.faces)}-face view disagrees with the cube the complete views fix here "
+                    f"its {len(observation.faces)}-face view disagrees with the cube the other cameras fix here "
                     f"({distance_m * M_TO_MM:.1f} mm / {np.degrees(angle_rad):.2f} deg)"
                 )
                 outliers.append(

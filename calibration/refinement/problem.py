@@ -24,6 +24,10 @@ SCALE_ENTRY = 6  # index of the scale within a camera block
 PLANE_PARAMS = 3  # a shared plane's unknowns: two tangent turns of its normal (rad), then its offset (m)
 PLANE_TANGENTS = 2
 MAX_OUTLINE_WEIGHT = 10.0  # an outline counts at most like a point with a tenth of a point's noise
+# Two side faces cannot tell a vertical depth gradient from a pitch of the camera (both tilt them
+# alike; only a third face shears differently), so a camera whose views are all partial keeps a
+# rigid pose and a scale: a free field there traded against its rotation (0.09 deg worse).
+MIN_COMPLETE_FOR_FIELD = 2
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -401,11 +405,13 @@ def build_problem(
                 else field_basis(normalised_pixels(camera_intrinsics, outline[0]), params.field_order)
             )
     counts = {serial: sum(o.serial == serial for o in used) for serial in serials}
+    complete = {serial: sum(o.serial == serial and o.complete for o in used) for serial in serials}
     free = np.array(
         [
             params.depth_self_calibration
             and serial in intrinsics
             and counts[serial] >= params.min_field_observations
+            and complete[serial] >= MIN_COMPLETE_FOR_FIELD
             and (field_cameras is None or serial in field_cameras)
             for serial in serials
         ],

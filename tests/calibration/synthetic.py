@@ -6,6 +6,12 @@ the booth's centre. The cube rests on one face (random yaw, random place near th
 observation labels the three faces it sees +x, +y, +z through a random one of the three cube
 rotations that do so, as a real extraction would, so the 24-fold ambiguity is honest; its pose is
 fitted to noisy points sampled on those faces.
+
+:func:`make_level_booth` puts most cube positions level with the middle row, which then sees
+two side faces (and sometimes one, as if an occluder hid the other): partial observations whose
+planes are fitted the same way, whose centre along the two faces' shared edge is the truth plus
+``OUTLINE_SIGMA_M`` noise (what the outline gives), and whose one-face poses are only right in the
+face's normal.
 """
 
 from __future__ import annotations
@@ -42,6 +48,10 @@ NOISE_M = 0.001  # 1 mm depth noise
 ROOM_HALF_M = np.array([PILLAR_HALF_X_M + 0.12, PILLAR_HALF_Y_M + 0.12])
 CEILING_M = 2.4
 ROOM_NOISE_AT_1M_M = 0.0015  # D4xx depth noise grows with the square of depth
+# Level with the middle row (1.15 m): it sees two side faces; one high and one low height give it three.
+LEVEL_HEIGHTS_M = (1.15, 1.12, 1.18, 1.14, 1.16, 0.82, 1.13, 1.17, 1.50)
+OUTLINE_SIGMA_M = 0.001  # the outline's error along a two-face view's edge (the virtual booth measured 0.5 mm)
+ONE_FACE_SHARE = 0.15  # of two-face views, this share lose one face to an occluder
 
 
 def serial_for(row: int, col: int) -> str:
@@ -106,8 +116,9 @@ def cube_poses(rng: np.random.Generator, count: int, centred: bool = False) -> d
     return poses
 
 
-def visible_faces(camera_from_cube: np.ndarray, edge_m: float = CUBE_EDGE_M) -> np.ndarray | None:
-    """Indices (3,) of the faces a camera sees well, or None if it cannot use this position."""
+def visible_faces(camera_from_cube: np.ndarray, edge_m: float = CUBE_EDGE_M, min_faces: int = 3) -> np.ndarray | None:
+    """Indices (at least ``min_faces``) of the faces a camera sees well, or None if it cannot use
+    this position."""
     centre = camera_from_cube[:3, 3]
     if not DEPTH_RANGE_M[0] < centre[2] < DEPTH_RANGE_M[1]:
         return None
@@ -118,13 +129,17 @@ def visible_faces(camera_from_cube: np.ndarray, edge_m: float = CUBE_EDGE_M) -> 
     to_camera = -face_centres / np.linalg.norm(face_centres, axis=1, keepdims=True)
     cosines = np.einsum("ij,ij->i", normals, to_camera)
     faces = np.flatnonzero(cosines > MIN_FACE_COS)
-    return faces if len(faces) == 3 else None
+    return faces if len(faces) >= min_faces else None
 
 
 def labelling_for(faces: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-    """A random cube rotation S (3, 3) whose columns are the visible faces' normals (cube frame)."""
+    """A random cube rotation S (3, 3) whose first columns are the visible faces' normals (cube
+    frame), in any order: the labelled cube's +x, +y, +z faces, the first ``len(faces)``."""
     visible = FACE_NORMALS_CUBE[faces]
-    options = [s for s in cube_rotations() if all(np.any(np.all(np.isclose(s.T, n), axis=1)) for n in visible)]
+    count = len(faces)
+    options = [
+        s for s in cube_rotations() if all(np.any(np.all(np.isclose(s.T[:count], n), axis=1)) for n in visible)
+    ]
     return options[rng.integers(len(options))]
 
 
@@ -177,6 +192,90 @@ def observe(
     fitted = fit_cube(planes, edge_m)
     rms = float(np.sqrt(np.mean([p.rms_m**2 for p in planes])))
     return CubeObservation(serial, position, fitted, (planes[0], planes[1], planes[2]), edge_m, rms, 1.0)
+
+
+def observe_partial(
+    serial: str,
+    position: str,
+    camera_from_cube_true: np.ndarray,
+    faces: np.ndarray,
+    rng: np.random.Generator,
+    noise_m: float = NOISE_M,
+    edge_m: float = CUBE_EDGE_M,
+) -> CubeObservation:
+    """A one- or two-face CubeObservation of the cube at ``camera_from_cube_true`` seeing ``faces``.
+
+    Planes as in :func:`observe`; two faces: the rotation nearest ``[n_x, n_y, n_x x n_y]``, the
+    centre from the two planes across their edge and truth + ``OUTLINE_SIGMA_M`` noise along it;
+    one face: the normal and its plane's offset, the rest the truth turned up to 20 deg about the
+    normal and moved 10 mm in its plane (a placeholder).
+    """
+    labelling = labelling_for(faces, rng)
+    camera_from_cube = camera_from_cube_true @ make_transform(labelling, np.zeros(3))
+    half = edge_m / 2 - FACE_INSET_M
+    planes = []
+    for axis in range(len(faces)):
+        square = rng.uniform(-half, half, (POINTS_PER_FACE, 2))
+        points_cube = np.insert(square, axis, edge_m / 2, axis=1)
+        points_camera = apply_transform(camera_from_cube, points_cube) + rng.normal(0, noise_m, points_cube.shape)
+        planes.append(fit_face(points_camera))
+    normals = [plane.normal for plane in planes]
+    true_rotation, true_centre = camera_from_cube[:3, :3], camera_from_cube[:3, 3]
+    if len(faces) == 2:
+        u, _, vt = np.linalg.svd(np.column_stack([*normals, np.cross(*normals)]))
+        rotation = u @ vt
+        edge = rotation[:, 2]
+        rows = np.array([*normals, edge])
+        offsets = [n @ plane.centroid - edge_m / 2 for n, plane in zip(normals, planes, strict=True)]
+        offsets.append(edge @ true_centre + rng.normal(0.0, OUTLINE_SIGMA_M))
+        centre, sigma = np.linalg.solve(rows, offsets), OUTLINE_SIGMA_M
+    else:
+        turn = Rotation.from_rotvec(normals[0] * np.radians(rng.uniform(-20, 20))).as_matrix()
+        first = turn @ true_rotation
+        u, _, vt = np.linalg.svd(np.column_stack([normals[0], first[:, 1], first[:, 2]]))
+        rotation = u @ vt
+        in_plane = rng.normal(0.0, 0.01, 3)
+        in_plane -= (in_plane @ normals[0]) * normals[0]
+        centre = true_centre + in_plane
+        centre += (normals[0] @ planes[0].centroid - edge_m / 2 - normals[0] @ centre) * normals[0]
+        sigma = float("inf")
+    rms = float(np.sqrt(np.mean([p.rms_m**2 for p in planes])))
+    return CubeObservation(
+        serial, position, make_transform(rotation, centre), tuple(planes), edge_m, rms, 1.0, edge_centre_sigma_m=sigma
+    )
+
+
+@cache
+def make_level_booth(seed: int = 0, positions: int = 18, noise_m: float = NOISE_M) -> SyntheticBooth:
+    """The booth with the cube mostly level with the middle row (``LEVEL_HEIGHTS_M``): cameras
+    that see two faces (or one) give partial observations (:func:`observe_partial`)."""
+    rng = np.random.default_rng(seed)
+    rows, world_from_camera = booth_cameras()
+    reference = rows[0][0]
+    reference_from_world = invert_transform(world_from_camera[reference])
+    truth = {serial: reference_from_world @ pose for serial, pose in world_from_camera.items()}
+    cubes = {}
+    for k in range(positions):
+        yaw = rng.uniform(0, 2 * np.pi)
+        rotation = np.array([[np.cos(yaw), -np.sin(yaw), 0], [np.sin(yaw), np.cos(yaw), 0], [0, 0, 1]])
+        offset = rng.uniform(-CUBE_OFFSET_M, CUBE_OFFSET_M, 2)
+        cubes[f"p{k:02d}"] = make_transform(rotation, [*offset, LEVEL_HEIGHTS_M[k % len(LEVEL_HEIGHTS_M)]])
+    observations = []
+    for position, world_from_cube in cubes.items():
+        for serial, world_from_cam in world_from_camera.items():
+            camera_from_cube = invert_transform(world_from_cam) @ world_from_cube
+            faces = visible_faces(camera_from_cube, min_faces=2)
+            if faces is None:
+                continue
+            if len(faces) == 3:
+                observation = observe(serial, position, camera_from_cube, rng, noise_m)
+            else:
+                if rng.uniform() < ONE_FACE_SHARE:
+                    faces = faces[rng.integers(2) :][:1]
+                observation = observe_partial(serial, position, camera_from_cube, faces, rng, noise_m)
+            if observation is not None:
+                observations.append(observation)
+    return SyntheticBooth(rows, reference, world_from_camera, truth, cubes, tuple(observations))
 
 
 @cache  # booths are immutable values; tests share them instead of rebuilding (~0.2 s each)

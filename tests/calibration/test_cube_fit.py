@@ -125,13 +125,85 @@ def test_tripod_points_do_not_bias_the_cube() -> None:
     assert report.outliers_removed > 0
 
 
-def test_two_faces_only_is_rejected() -> None:
+def side_pose(rng: np.random.Generator) -> np.ndarray:
+    """A cube pose (4, 4) level with the camera, turned to show two side faces (its z axis vertical)."""
+    turn = Rotation.from_euler("y", rng.uniform(30, 60), degrees=True) * Rotation.from_euler(
+        "x", rng.uniform(-3, 3), degrees=True
+    )
+    return make_transform(turn, [rng.uniform(-0.1, 0.1), rng.uniform(-0.05, 0.05), rng.uniform(1.0, 1.4)])
+
+
+def partial_errors(observation: CubeObservation, camera_from_cube: np.ndarray) -> tuple[float, float, float]:
+    """Worst angle (deg) of the seen faces' normals to the true ones, and the centre error (m)
+    along the observation's +z (two faces: their shared edge) and across it."""
+    truth = FACE_NORMALS_CUBE @ camera_from_cube[:3, :3].T
+    seen = observation.camera_from_cube[:3, :3].T[: len(observation.faces)]
+    angle = float(np.degrees(np.arccos(np.clip((seen @ truth.T).max(axis=1), -1.0, 1.0))).max())
+    offset = observation.camera_from_cube[:3, 3] - camera_from_cube[:3, 3]
+    along = float(offset @ observation.camera_from_cube[:3, 2])
+    return angle, abs(along), float(np.linalg.norm(offset - along * observation.camera_from_cube[:3, 2]))
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_two_faces_fix_the_rotation_and_the_outline_the_centre_along_their_edge(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    camera_from_cube = side_pose(rng)
+    points, _, _ = sample_visible_faces(rng, camera_from_cube, 10_000, noise_m=0.001)
+    observation = observe(points, rng).result
+    assert isinstance(observation, CubeObservation), observation
+    assert len(observation.faces) == 2 and not observation.complete and observation.pose_known
+    angle_deg, along_m, across_m = partial_errors(observation, camera_from_cube)
+    # Measured over these seeds: 0.018 deg, 0.27 mm along the edge (outline), 0.02 mm across (planes).
+    assert angle_deg < 0.03
+    assert across_m < 0.0005
+    assert along_m < 0.0004
+    assert along_m < observation.edge_centre_sigma_m < 0.002  # 1.2 mm: a third of the 3.5 mm point spacing
+    rotation = observation.camera_from_cube[:3, :3]
+    for k, face in enumerate(observation.faces):
+        np.testing.assert_allclose(face.normal, rotation[:, k])
+    assert rotation[:, 2] @ [0.0, -1.0, 0.0] > 0.99  # their shared edge, +z, points up the image
+    assert 0.5 < observation.quality < 0.7  # two of three faces
+
+
+def test_a_cut_outline_leaves_the_centre_along_the_edge_unmeasured() -> None:
+    rng = np.random.default_rng(20)
+    camera_from_cube = side_pose(rng)
+    points, _, _ = sample_visible_faces(rng, camera_from_cube, 10_000, noise_m=0.001)
+    height = apply_transform(invert_transform(camera_from_cube), points) @ (camera_from_cube[:3, :3].T @ [0, -1, 0])
+    hidden = height > HALF - 0.06  # something in front hides the top 60 mm of both faces
+    observation = observe(points[~hidden], rng).result
+    assert isinstance(observation, CubeObservation), observation
+    assert len(observation.faces) == 2
+    assert observation.edge_centre_sigma_m == np.inf and not observation.pose_known
+    assert partial_errors(observation, camera_from_cube)[0] < 0.05  # the planes are as good as ever
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_one_face_fixes_its_plane(seed: int) -> None:
+    rng = np.random.default_rng(30 + seed)
+    turn = Rotation.from_euler("yz", [rng.uniform(-8, 8), rng.uniform(0, 90)], degrees=True)
+    camera_from_cube = make_transform(turn * Rotation.from_euler("y", 90, degrees=True), [0.05, 0.0, 1.1])
+    points, _, faces = sample_visible_faces(rng, camera_from_cube, 6000, noise_m=0.001)
+    front = faces == np.bincount(faces).argmax()  # an occluder hides any sliver of a second face
+    points, faces = points[front], faces[front]
+    observation = observe(points, rng).result
+    assert isinstance(observation, CubeObservation), observation
+    assert len(observation.faces) == 1 and not observation.pose_known
+    assert observation.edge_centre_sigma_m == np.inf
+    face = observation.faces[0]
+    true_normal = FACE_NORMALS_CUBE[faces[0]] @ camera_from_cube[:3, :3].T
+    assert np.degrees(np.arccos(min(1.0, face.normal @ true_normal))) < 0.1
+    assert abs(true_normal @ (face.centroid - camera_from_cube[:3, 3]) - HALF) < 0.0005
+    # The rest of the pose is the outline's placeholder: the square's middle, turned like its sides.
+    assert pose_errors(observation, camera_from_cube)[0] < 2.0
+
+
+def test_the_papers_rule_rejects_partial_views() -> None:
     rng = np.random.default_rng(5)
-    edge_on = make_transform(Rotation.from_euler("y", 40, degrees=True), [0.05, 0.0, 1.2])
-    points, _, _ = sample_visible_faces(rng, edge_on, 10_000, noise_m=0.001)
-    result = observe(points, rng).result
+    points, _, _ = sample_visible_faces(rng, side_pose(rng), 10_000, noise_m=0.001)
+    result = observe(points, rng, CubeFitParams(min_visible_faces=3)).result
     assert isinstance(result, RejectedObservation)
-    assert result.reason == "only 2 faces visible"
+    assert result.reason == "only 2 faces visible (need 3)"
     assert (result.serial, result.position) == ("cam", "h1")
 
 

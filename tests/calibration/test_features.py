@@ -183,11 +183,52 @@ def test_rejects_small_cube_for_too_few_points() -> None:
     assert reason.startswith("too few cube points (") and reason.endswith(" < 1500)")
 
 
-def test_rejects_two_visible_faces() -> None:
+def level_view(rng: np.random.Generator) -> np.ndarray:
+    """A cube pose (4, 4) level with the camera, looking at a vertical edge: two side faces."""
+    turn = Rotation.from_euler("zxy", [rng.uniform(-5, 5), rng.uniform(-4, 4), rng.uniform(25, 65)], degrees=True)
+    return make_transform(turn, [rng.uniform(-0.1, 0.1), rng.uniform(-0.05, 0.05), rng.uniform(0.9, 1.3)])
+
+
+@pytest.mark.parametrize("seed", range(8))
+def test_a_level_camera_sees_two_faces_and_the_outline_places_the_cube_along_their_edge(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    depth_from_cube = level_view(rng)
+    observation = observe_cube(render_burst([cube_box(depth_from_cube)], rng), "p")
+    assert isinstance(observation, CubeObservation), observation
+    assert len(observation.faces) == 2 and observation.pose_known
+    angle_deg, centre_m = pose_errors(observation, depth_from_cube)
+    # Measured over these seeds (640 x 480, 1 mm noise, segmentation's 2 px erosion): at most
+    # 0.016 deg, and 0.81 mm off along the edge, against a sigma of 1.3-1.4 mm.
+    assert angle_deg < 0.025
+    assert centre_m < 0.0012
+    assert centre_m < observation.edge_centre_sigma_m < 0.002
+
+
+def test_an_occluded_outline_keeps_the_planes_and_drops_the_centre_along_the_edge() -> None:
     rng = np.random.default_rng(14)
-    # Camera level with the cube, looking at a vertical edge: two side faces only.
-    side_on = make_transform(Rotation.from_euler("y", 45, degrees=True), [0.0, 0.0, 1.0])
-    assert _reason(render_burst([cube_box(side_on)], rng)) == "only 2 faces visible"
+    depth_from_cube = make_transform(Rotation.from_euler("y", 45, degrees=True), [0.0, 0.0, 1.1])
+    plank = Box(make_transform(np.eye(3), [0.0, -0.095, 0.8]), np.array([0.3, 0.03, 0.01]), GREY)  # hides the top
+    observation = observe_cube(render_burst([cube_box(depth_from_cube), plank], rng), "p")
+    assert isinstance(observation, CubeObservation), observation
+    assert len(observation.faces) == 2
+    assert not observation.pose_known and observation.edge_centre_sigma_m == np.inf
+    truth = FACE_NORMALS_CUBE @ depth_from_cube[:3, :3].T
+    for face in observation.faces:  # each face's plane is still right
+        normal = truth[np.argmax(truth @ face.normal)]
+        assert np.degrees(np.arccos(min(1.0, normal @ face.normal))) < 0.05
+        assert abs(normal @ (face.centroid - depth_from_cube[:3, 3]) - CUBE_EDGE_M / 2) < 0.0005
+
+
+def test_one_face_seen_square_on_is_a_partial_view() -> None:
+    rng = np.random.default_rng(19)
+    face_on = make_transform(Rotation.from_euler("yz", [5, 30], degrees=True), [0.0, 0.0, 1.0])
+    observation = observe_cube(render_burst([cube_box(face_on)], rng), "p")
+    assert isinstance(observation, CubeObservation), observation
+    assert len(observation.faces) == 1 and not observation.pose_known
+    face = observation.faces[0]
+    normal = face_on[:3, 2] * -1  # the cube's -z face looks at the camera
+    assert np.degrees(np.arccos(min(1.0, normal @ face.normal))) < 0.05
+    assert abs(normal @ (face.centroid - face_on[:3, 3]) - CUBE_EDGE_M / 2) < 0.0005
 
 
 def test_rejects_malformed_and_mixed_bursts() -> None:
