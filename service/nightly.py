@@ -3,13 +3,15 @@
 A night: capture the parked cube (``nightly_captures`` captures at ``nightly_height``) into a
 nightly session, then a ``nightly`` job measures every camera's drift against the current
 calibration: at each parked capture the camera's cube, mapped with the current extrinsics, is
-compared with every other camera's (median over the others of the cube-centre distance in mm and
-the rotation angle, modulo the cube's symmetries, in deg), so one bumped camera stands out while
-the others agree. No camera over ``drift_threshold_mm`` / ``_deg``: nothing changes. Otherwise the
+compared with the cube the other cameras fix (cube-centre distance in mm, rotation angle modulo the
+cube's symmetries in deg), with its uncertainty from the capture's noise, the faces and points
+seen (a partial view counts in the directions it fixes) and the calibration's own held-out error,
+so one bumped camera stands out while the others agree (``calibration.drift``). No camera both
+over ``drift_threshold_mm`` / ``_deg`` and significantly so: nothing changes. Otherwise the
 booth is recalibrated from the last full session together with tonight's captures: each drifted
-camera is first re-located on the parked cube against the cameras that did not move (symmetry
-resolved by its current pose), its old observations are carried into its new frame by that rigid
-motion, and the whole booth is solved again. The candidate is published only when the quality
+camera is first re-located on the parked cube against the cameras that did not move (the
+correction its disagreement implies, in the directions its views fix), its old observations are
+carried into its new frame by that rigid motion, and the whole booth is solved again. The candidate is published only when the quality
 gate passes: every booth camera solved, and no camera disagreeing with the others on tonight's
 captures more than under the current calibration, beyond the margins. Whatever happens, the run
 is recorded (action, reason, per-camera drift) and the current version stays valid.
@@ -31,9 +33,10 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from calibration import drift
 from calibration.camera_model import Intrinsics
-from calibration.cube_symmetry import nearest_symmetry, resolve_labelling, symmetry_transforms
 from calibration.depth_model import DepthCorrection, correct_observations
+from calibration.drift import CalibrationSigma, CameraDrift, moved_cameras
 from calibration.graph_calibration import GraphParams, calibrate_paper
 from calibration.observation import CubeObservation, RejectedObservation
 from calibration.refinement import RefinementParams
@@ -52,7 +55,6 @@ if TYPE_CHECKING:
 
 logger = logging.getLogger(__name__)
 M_TO_MM = 1000.0
-MIN_OTHERS = 2  # a camera's drift needs at least this many other cameras on the same parked capture
 UNCHANGED_MM = 0.01  # a pose this close to the session's needs no correction of its old observations
 UNCHANGED_DEG = 0.001
 SCHEDULER_MAX_SLEEP_S = 60.0  # the scheduler re-reads the clock at least this often (clock changes, DST)
@@ -165,103 +167,35 @@ def due_slot(schedule: CronSchedule, now: datetime, grace_s: float) -> datetime 
 # Drift
 
 
-@dataclass(frozen=True, slots=True)
-class CameraDrift:
-    """One camera on tonight's captures under one calibration: its disagreement with the others.
-
-    ``mm`` / ``deg``: mean over the parked captures of the median (over the other cameras) cube
-    centre distance / rotation angle; None when it was not measured, and ``note`` says why.
-    """
-
-    serial: str
-    mm: float | None
-    deg: float | None
-    captures: int
-    note: str = ""
-
-    def as_dict(self) -> dict[str, Any]:
-        return {"serial": self.serial, "mm": self.mm, "deg": self.deg, "captures": self.captures, "note": self.note}
+def calibration_sigma(document: ExtrinsicsDocument) -> dict[str, CalibrationSigma]:
+    """How well the calibration predicts each camera's cube at a new capture: its held-out error
+    (the global method), else its residuals (the paper method); cameras with neither are left to
+    ``calibration.drift``'s default."""
+    sigma = {}
+    for camera in document.cameras:
+        mm, deg = camera.heldout_mm, camera.heldout_deg
+        if mm is None or deg is None:
+            mm, deg = camera.residual_mm, camera.residual_deg
+        if mm is not None and deg is not None:
+            sigma[camera.serial] = CalibrationSigma(float(mm), float(deg))
+    return sigma
 
 
-def _pairwise_disagreement(poses: Mapping[str, np.ndarray]) -> dict[str, tuple[float, float]]:
-    serials = list(poses)
-    stacked = np.array([poses[s] for s in serials])
-    centres = stacked[:, :3, 3]
-    distances = np.linalg.norm(centres[:, None] - centres[None], axis=-1) * M_TO_MM
-    relative = np.einsum("aji,bjk->abik", stacked[:, :3, :3], stacked[:, :3, :3])  # R_a^T R_b
-    _, angles = nearest_symmetry(relative)
-    disagreement = {}
-    for index, serial in enumerate(serials):
-        others = [j for j in range(len(serials)) if j != index]
-        disagreement[serial] = (float(np.median(distances[index, others])),
-                                float(np.degrees(np.median(angles[index, others]))))
-    return disagreement
-
-
-def measure_drift(observations: Sequence[CubeObservation], transforms: Mapping[str, np.ndarray],
+def measure_drift(observations: Sequence[CubeObservation], document: ExtrinsicsDocument,
                   serials: Sequence[str]) -> dict[str, CameraDrift]:
-    """Every booth camera's disagreement with the others on the parked captures under ``transforms``."""
-    by_position: dict[str, dict[str, np.ndarray]] = {}
-    for observation in observations:
-        if observation.serial in transforms:
-            by_position.setdefault(observation.position, {})[observation.serial] = (
-                transforms[observation.serial] @ observation.camera_from_cube
-            )
-    values: dict[str, list[tuple[float, float]]] = {serial: [] for serial in serials}
-    for poses in by_position.values():
-        if len(poses) > MIN_OTHERS:
-            for serial, value in _pairwise_disagreement(poses).items():
-                values.setdefault(serial, []).append(value)
-    drift = {}
-    for serial in serials:
-        measured = values.get(serial, [])
-        if not measured:
-            note = "not calibrated" if serial not in transforms else "did not see the parked cube with 3 faces"
-            drift[serial] = CameraDrift(serial, None, None, 0, note)
-            continue
-        mm, deg = np.mean(measured, axis=0)
-        drift[serial] = CameraDrift(serial, float(mm), float(deg), len(measured))
-    return drift
+    """Every booth camera's drift on the parked captures under one calibration (see ``calibration.drift``)."""
+    return drift.measure_drift(observations, document.transforms(), serials, calibration_sigma(document))
 
 
-def drifted(drift: Mapping[str, CameraDrift], threshold_mm: float, threshold_deg: float) -> list[str]:
-    """Cameras whose drift exceeds either threshold, in the given order."""
-    return [s for s, d in drift.items() if d.mm is not None and (d.mm > threshold_mm or (d.deg or 0) > threshold_deg)]
+def drift_dict(camera: CameraDrift) -> dict[str, Any]:
+    """One camera's drift as the night's record holds it (mm, deg, their 1-sigma, significance)."""
+    return {"serial": camera.serial, "mm": camera.mm, "deg": camera.deg, "sigma_mm": camera.sigma_mm,
+            "sigma_deg": camera.sigma_deg, "significance": camera.significance, "captures": camera.captures,
+            "faces": camera.faces, "note": camera.note}
 
 
 # --------------------------------------------------------------------------------------------
 # Relocation and recalibration
-
-
-def _mean_pose(poses: np.ndarray) -> np.ndarray:
-    """Chordal mean (4, 4) of poses (N, 4, 4) already in one cube labelling."""
-    u, _, vt = np.linalg.svd(poses[:, :3, :3].sum(axis=0))
-    rotation = u @ np.diag([1.0, 1.0, np.sign(np.linalg.det(u @ vt))]) @ vt
-    mean = np.eye(4)
-    mean[:3, :3], mean[:3, 3] = rotation, poses[:, :3, 3].mean(axis=0)
-    return mean
-
-
-def relocate(serial: str, observations: Sequence[CubeObservation], transforms: Mapping[str, np.ndarray],
-             stable: Sequence[str]) -> np.ndarray | None:
-    """The new ``T_reference_from_camera`` of a moved camera from the parked captures, or None.
-
-    At each capture the stable cameras' cubes (current extrinsics) are averaged; the moved camera
-    must see that cube: of the 24 symmetric answers the one nearest its current pose is taken.
-    """
-    estimates = []
-    for position in sorted({o.position for o in observations if o.serial == serial}):
-        here = {o.serial: o for o in observations if o.position == position}
-        anchors = [s for s in stable if s in here and s in transforms]
-        if len(anchors) < MIN_OTHERS:
-            continue
-        poses = np.array([transforms[s] @ here[s].camera_from_cube for s in anchors])
-        labels = resolve_labelling(poses)
-        cube = _mean_pose(poses @ symmetry_transforms()[labels])
-        candidates = cube @ symmetry_transforms() @ invert_transform(here[serial].camera_from_cube)
-        angles = [rotation_angle_deg(transforms[serial], candidate) for candidate in candidates]
-        estimates.append(candidates[int(np.argmin(angles))])
-    return _mean_pose(np.array(estimates)) if estimates else None
 
 
 def carry_observation(observation: CubeObservation, new_from_old: np.ndarray) -> CubeObservation:
@@ -322,8 +256,9 @@ def recalibrate(session_observations: Sequence[CubeObservation], rejected: Seque
     target = dict(transforms)
     relocated = {}
     parked_now = corrected(parked, current, intrinsics or {})
+    sigma = calibration_sigma(current)
     for serial in moved:
-        pose = relocate(serial, parked_now, transforms, stable)
+        pose = drift.relocate(serial, parked_now, transforms, stable, sigma)
         if pose is not None:
             relocated[serial] = target[serial] = pose
     carried = []
@@ -359,12 +294,12 @@ def _observations(recordings: RecordingSet, workers: int, context: JobContext,
     return found, rejected, depth_intrinsics(outcomes)
 
 
-def _scores(drift: Mapping[str, CameraDrift]) -> dict[str, dict[str, float | None]]:
-    return {serial: {"mm": d.mm, "deg": d.deg} for serial, d in drift.items()}
+def _scores(drifts: Mapping[str, CameraDrift]) -> dict[str, dict[str, float | None]]:
+    return {serial: {"mm": d.mm, "deg": d.deg} for serial, d in drifts.items()}
 
 
-def _drift_table(drift: Mapping[str, CameraDrift]) -> list[dict[str, Any]]:
-    return [d.as_dict() for d in drift.values()]
+def _drift_table(drifts: Mapping[str, CameraDrift]) -> list[dict[str, Any]]:
+    return [drift_dict(d) for d in drifts.values()]
 
 
 class NightlyHandler:
@@ -379,12 +314,13 @@ class NightlyHandler:
         tonight = open_recording_set(spec.session_folder)
         parked, _, parked_intrinsics = _observations(tonight, config.workers, context, "features (parked cube)")
         serials = list(tonight.booth.serials)
-        drift = measure_drift(corrected(parked, current, parked_intrinsics), current.transforms(), serials)
-        moved = drifted(drift, config.drift_threshold_mm, config.drift_threshold_deg)
-        details: dict[str, Any] = {"drift": _drift_table(drift), "moved": moved, "booth": serials,
-                                   "thresholds": {"mm": config.drift_threshold_mm, "deg": config.drift_threshold_deg}}
-        if not any(d.mm is not None for d in drift.values()):
-            raise JobRefusedError("no camera saw the parked cube with 3 faces: drift could not be measured")
+        drifts = measure_drift(corrected(parked, current, parked_intrinsics), current, serials)
+        moved = moved_cameras(drifts, config.drift_threshold_mm, config.drift_threshold_deg)
+        details: dict[str, Any] = {"drift": _drift_table(drifts), "moved": moved, "booth": serials,
+                                   "thresholds": {"mm": config.drift_threshold_mm, "deg": config.drift_threshold_deg,
+                                                  "significance": drift.DriftParams().significance}}
+        if not any(d.measured for d in drifts.values()):
+            raise JobRefusedError("no camera saw the parked cube together with two others: drift could not be measured")
         if not moved:
             return JobOutcome(None, {}, details)
         full = context.store.session(int(params["full_session_id"]))
@@ -398,11 +334,10 @@ class NightlyHandler:
         candidate = recalibrate(observations, rejected, parked, session_set, current, session_poses, moved, source,
                                 spec.job.method, {**parked_intrinsics, **intrinsics})
         check_usable(candidate.document)
-        after = measure_drift(corrected(parked, candidate.document, parked_intrinsics),
-                              candidate.document.transforms(), serials)
+        after = measure_drift(corrected(parked, candidate.document, parked_intrinsics), candidate.document, serials)
         details.update(candidate_drift=_drift_table(after), relocated=sorted(candidate.relocated),
                        not_relocated=list(candidate.not_relocated),
-                       scores={"current": _scores(drift), "candidate": _scores(after)})
+                       scores={"current": _scores(drifts), "candidate": _scores(after)})
         return JobOutcome(candidate.document.model_dump_json(), {"nightly": details, **candidate.views}, details)
 
     def finish(self, job: JobRecord, outcome: JobOutcome, worker: Worker) -> None:
@@ -410,9 +345,8 @@ class NightlyHandler:
         details = outcome.details
         if outcome.document_json is None:
             worst = max((d for d in details["drift"] if d["mm"] is not None), key=lambda d: d["mm"])
-            reason = (f"no camera drifted beyond {details['thresholds']['mm']:g} mm / "
-                      f"{details['thresholds']['deg']:g} deg (largest: {worst['serial']} {worst['mm']:.2f} mm, "
-                      f"{worst['deg']:.3f} deg)")
+            reason = (f"no camera drifted significantly beyond {details['thresholds']['mm']:g} mm / "
+                      f"{details['thresholds']['deg']:g} deg (largest: {worst['serial']} {_with_sigma(worst)})")
             worker.finish_without_version(job, {"action": "none", "reason": reason})
             _record_night(worker.store, slot, "succeeded", "none", reason, details, None)
             return
@@ -433,6 +367,15 @@ class NightlyHandler:
     def ended(self, job: JobRecord, status: JobStatus, error: str | None, worker: Worker) -> None:
         slot = str(job.params.get("slot", ""))
         _record_night(worker.store, slot, str(status), "none", f"the nightly job {status}: {error}", {}, None)
+
+
+def _with_sigma(camera: Mapping[str, Any]) -> str:
+    """``0.31 +- 0.40 mm, 0.050 +- 0.060 deg (1.2 sigma)`` for one camera's drift record."""
+    text = f"{camera['mm']:.2f} mm, {camera['deg']:.3f} deg"
+    if camera.get("sigma_mm") is not None:
+        text = (f"{camera['mm']:.2f} +- {camera['sigma_mm']:.2f} mm, {camera['deg']:.3f} +- "
+                f"{camera['sigma_deg']:.3f} deg ({camera['significance']:.1f} sigma)")
+    return text
 
 
 def _gate_scores(scores: Mapping[str, Mapping[str, float | None]]) -> dict[str, CameraScore]:
