@@ -186,9 +186,12 @@ def test_a_quiet_night_measures_every_camera_and_changes_nothing(nights: Nights)
     night = nights.quiet
 
     assert night.status == "succeeded" and night.action == "none" and night.version is None
-    assert "no camera drifted beyond 5 mm / 0.5 deg" in night.reason
+    assert "no camera drifted significantly beyond 5 mm / 0.5 deg" in night.reason
     measured = [d for d in night.details["drift"] if d["mm"] is not None]
-    assert len(measured) >= 10 and max(d["mm"] for d in measured) < 5.0
+    assert len(measured) == 12 and max(d["mm"] for d in measured) < 5.0  # every camera is checked
+    for camera in measured:  # each with its uncertainty, which explains a quiet night's disagreement
+        assert camera["sigma_mm"] > 0 and camera["sigma_deg"] > 0
+        assert camera["significance"] < night.details["thresholds"]["significance"]
     assert night.details["moved"] == []
     assert nights.bumped.version == 2  # the quiet night made no version: v2 came the night after
     assert len(nights.context.store.positions(night.session_id)) == 1
@@ -201,6 +204,7 @@ def test_a_bumped_camera_is_found_recalibrated_and_published(nights: Nights) -> 
     assert night.details["moved"] == [BUMPED] and night.details["relocated"] == [BUMPED]
     drift = {d["serial"]: d for d in night.details["drift"]}
     assert drift[BUMPED]["mm"] > 10.0 and drift[BUMPED]["deg"] > 0.5
+    assert drift[BUMPED]["significance"] > night.details["thresholds"]["significance"]
     current = context.publisher.current()
     assert current.record.version == night.version == 2 and current.record.origin == "nightly"
     truth = {c.serial: nights.moved.reference_from_camera(c.serial) for c in nights.moved.cameras}
