@@ -11,9 +11,10 @@ over ``drift_threshold_mm`` / ``_deg`` and significantly so: nothing changes. Ot
 booth is recalibrated from the last full session together with tonight's captures: each drifted
 camera is first re-located on the parked cube against the cameras that did not move (the
 correction its disagreement implies, in the directions its views fix), its old observations are
-carried into its new frame by that rigid motion, and the whole booth is solved again. The candidate is published only when the quality
-gate passes: every booth camera solved, and no camera disagreeing with the others on tonight's
-captures more than under the current calibration, beyond the margins. Whatever happens, the run
+carried into its new frame by that rigid motion, and the whole booth is solved again. The
+candidate is published only when the quality gate passes: every booth camera solved, and no
+camera disagreeing with the others on tonight's captures more than under the current
+calibration, beyond the margins. Whatever happens, the run
 is recorded (action, reason, per-camera drift) and the current version stays valid.
 
 The scheduler evaluates a 5-field cron expression in local time; a night is claimed by inserting
@@ -51,7 +52,7 @@ from service.store import JobRecord, JobStatus, NightlyRunRecord, ServiceError, 
 from service.worker import JobContext, JobKind, JobOutcome, JobRefusedError, JobSpec, Worker, check_usable
 
 if TYPE_CHECKING:
-    from service.app import ServiceContext
+    from service.context import ServiceContext
 
 logger = logging.getLogger(__name__)
 M_TO_MM = 1000.0
