@@ -21,12 +21,17 @@ where the cube ends, at its silhouette against the background, and segmentation 
 few pixels off both ends (its border erosion and the depth-edge pixel: ``outline_inset_px``), so
 the points' extent along the edge is centred on the cube's centre: the midpoint of the trimmed
 extent (the same share trimmed at both ends keeps the midpoint of any distribution symmetric
-about the centre) gives that component. Its 1-sigma is a third of the mean point spacing (which
-end pixel survives erosion), combined with any shortfall of the extent that the inset does not
-explain; a shortfall of more than ``outline_cut_spacings`` point spacings means something in
-front (an occluder, the image border) cut the outline, and the component is left unmeasured
-(sigma inf). Measured on the virtual booth's level middle row (quick, 424 x 240, 4.2 mm point
-spacing): the along-edge error was 0.47 mm RMS, below the 1.4 mm sigma. One plane fixes its
+about the centre) gives that component. Where the camera looks a little up or down at the cube,
+the end face it faces is a thin band of valid depth, the side faces run on to that edge, and only
+the other end is a silhouette: each end's own loss in pixels (the focal length gives a pixel's
+size there) is put back first. Its 1-sigma is a third of the mean point spacing (which end pixel
+survives erosion), the ends' insets' own uncertainty where they differ, and any shortfall of the
+extent that the insets do not explain; a shortfall of more than ``outline_cut_spacings`` point
+spacings means something in front (an occluder, the image border) cut the outline, and the
+component is left unmeasured (sigma inf). Measured on the virtual booth (``partial_views`` and a
+level booth at quick size, 56 two-face views): 0.36 mm RMS along the edge level with the cube,
+0.84 mm RMS (at most 2.4) with the bottom face at a grazing angle (8 mm before the ends' insets),
+sigma 1.5 and 2.1-2.8 mm. One plane fixes its
 normal and the centre's distance along it; the rest of a one-face pose comes from the face's
 outline (the rotation about the normal that makes its trimmed bounding box smallest, the box's
 centre) as a rough placeholder only.
@@ -59,6 +64,12 @@ SMALL_ANGLE_RAD = 1e-8  # below this the left Jacobian's series is exact to doub
 ROBUST_LOSSES = ("linear", "soft_l1", "huber", "cauchy", "arctan")  # what scipy's least_squares offers
 OUTLINE_ANGLES = 90  # one-degree steps over the quarter turn that tells a square's orientation
 OUTLINE_SPACING_SIGMAS = 3.0  # the outline's midpoint is known to a third of a point spacing (see _outline_along_edge)
+OUTLINE_END_SHARE = 0.05  # the points within this share of either end of an outline give that end's depth
+MIN_STRETCH_SINE = 0.2  # an edge within 12 deg of the ray is a face seen edge-on: no outline to speak of
+OUTLINE_BAND_PX = 6.0  # an end face this much wider than the inset has valid depth all along the edge
+SILHOUETTE_EXTRA_PX = 1.0  # a silhouette's mixed and flying pixels beyond the segmentation's inset
+SILHOUETTE_SIGMA_PX = 1.0
+CONVEX_SIGMA_PX = 0.5
 
 
 @dataclass(frozen=True, slots=True)
@@ -81,7 +92,10 @@ class CubeFitParams:
     # Pixels a face loses at each end of its outline: segmentation's border erosion (2 px) and the
     # depth-edge pixel (see ``calibration.features``, which sets it from the segmentation).
     outline_inset_px: float = 3.0
-    # An extent shorter than the edge by this many point spacings more than the inset explains was
+    # Where a side face meets a face seen at a grazing angle there is no silhouette to erode: only
+    # the points whose normals blend across the edge go (measured 0.3 px; a silhouette end: 2.7).
+    convex_inset_px: float = 0.5
+    # An extent shorter than the edge by this many point spacings more than the insets explain was
     # cut off by something in front (or the image border).
     outline_cut_spacings: float = 4.0
 
@@ -101,8 +115,11 @@ class CubeFitParams:
             raise CalibrationError(f"cube fit: min_visible_faces={self.min_visible_faces} must be 1, 2 or 3")
         if not 0 <= self.outline_trim < 0.25:
             raise CalibrationError(f"cube fit: outline_trim={self.outline_trim} must be in [0, 0.25)")
-        if not self.outline_inset_px >= 0:
-            raise CalibrationError(f"cube fit: outline_inset_px={self.outline_inset_px} must be >= 0")
+        if not (self.outline_inset_px >= 0 and self.convex_inset_px >= 0):
+            raise CalibrationError(
+                f"cube fit: outline_inset_px={self.outline_inset_px} and convex_inset_px={self.convex_inset_px} "
+                "must be >= 0"
+            )
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -260,34 +277,93 @@ def _trimmed_span(values: np.ndarray, trim: float) -> tuple[float, float]:
     return float((low + high) / 2), float((high - low) / (1.0 - 2.0 * trim))
 
 
+def _end_inset(band_px: float, params: CubeFitParams) -> tuple[float, float]:
+    """Pixels an outline end loses, and their uncertainty, given the width in pixels of the end's
+    own face as the camera sees it (0 when it faces away).
+
+    Segmentation takes ``outline_inset_px`` (its erosion and the depth-edge pixel) off the mask's
+    border, and a silhouette's mixed and flying pixels take about ``SILHOUETTE_EXTRA_PX`` more
+    (measured 4 px in all on the virtual booth level with the cube, 5.5 looking up at it; the
+    sensor's edge behaviour decides: give or take ``SILHOUETTE_SIGMA_PX``). An end face turned
+    towards the camera is a band beyond the side faces' end: narrower than the inset it is all
+    eroded or mixed depth and the end is still a silhouette; wider by ``OUTLINE_BAND_PX`` its
+    pixels are valid depth, the mask's border moves out to its far edge, and the side faces run
+    on to the convex edge they share with it, losing only ``convex_inset_px`` (points whose
+    normals blend across the edge; measured 0.3-0.5). Between, anything in that range, uniformly.
+    """
+    silhouette, convex = params.outline_inset_px + SILHOUETTE_EXTRA_PX, params.convex_inset_px
+    if band_px <= params.outline_inset_px:
+        return silhouette, SILHOUETTE_SIGMA_PX
+    if band_px >= params.outline_inset_px + OUTLINE_BAND_PX:
+        return convex, CONVEX_SIGMA_PX
+    share = (band_px - params.outline_inset_px) / OUTLINE_BAND_PX
+    return silhouette + share * (convex - silhouette), float(
+        np.hypot(SILHOUETTE_SIGMA_PX, (silhouette - convex) / np.sqrt(12.0))
+    )
+
+
+def _pixel_along(point: np.ndarray, axis: np.ndarray, focal_px: float | None, spacing: float, depth: float) -> float:
+    """The length in metres along ``axis`` (3,) that one depth pixel covers at ``point`` (3,): its
+    depth over the focal length, stretched as the axis turns towards the ray. Without a focal
+    length, the cloud's point spacing grown with depth (a cloud sampled one point per pixel)."""
+    if focal_px is None:
+        return spacing * float(point[2]) / depth
+    ray = point / np.linalg.norm(point)
+    stretch = max(float(np.linalg.norm(np.cross(axis, ray))), MIN_STRETCH_SINE)
+    return float(point[2]) / focal_px / stretch
+
+
 def _outline_along_edge(
-    points: Sequence[np.ndarray], rotation: np.ndarray, centre: np.ndarray, edge_m: float, params: CubeFitParams
+    points: Sequence[np.ndarray],
+    rotation: np.ndarray,
+    centre: np.ndarray,
+    edge_m: float,
+    params: CubeFitParams,
+    focal_px: float | None = None,
 ) -> tuple[np.ndarray, float]:
     """Two faces: the centre (3,) moved along their shared edge (+z) to the middle of their
     outline, and that component's 1-sigma in metres (inf when the outline is cut off).
 
-    The sigma: a third of the mean point spacing (which pixel at either end survives erosion:
-    each end is uniform over one spacing, so the midpoint's sigma is a fifth of it; a third
-    leaves room for the two ends' spacings differing), combined with any shortfall of the extent
-    beyond what the inset explains (shared unequally between the ends: at worst uniformly).
+    Each face's trimmed extent along the edge, with each end's inset (:func:`_end_inset`, in
+    pixels at that end: :func:`_pixel_along`, with the depth camera's ``focal_px``) put back, is
+    centred on the cube's centre. The sigma: a third of the mean point spacing (which pixel at
+    either end survives erosion: each end is uniform over one spacing, so the midpoint's sigma is
+    a fifth of it; a third leaves room for the ends' spacings differing); where the two ends'
+    insets differ, their own uncertainty too (alike, they cancel in the midpoint); and any
+    shortfall of the extent the insets do not explain (shared unequally between the ends: at
+    worst uniformly).
     """
     axis = rotation[:, 2]
-    midpoints, lengths, spacings, counts = [], [], [], []
+    midpoints, lengths, spacings, counts, end_sigmas = [], [], [], [], []
     for k, face in enumerate(points):
         local = (face - centre) @ rotation
-        midpoint, length = _trimmed_span(local[:, 2], params.outline_trim)
+        along = local[:, 2]
+        midpoint, length = _trimmed_span(along, params.outline_trim)
         _, width = _trimmed_span(local[:, 1 - k], params.outline_trim)  # the face's other in-plane axis
-        midpoints.append(midpoint)
-        lengths.append(length)
-        spacings.append(np.sqrt(max(length * width, 0.0) / len(face)))
+        spacing = np.sqrt(max(length * width, 0.0) / len(face))
+        low, high = np.quantile(along, [OUTLINE_END_SHARE, 1.0 - OUTLINE_END_SHARE])
+        losses, sigmas = [], []
+        for sign, near in ((-1.0, along <= low), (1.0, along >= high)):
+            pixel = _pixel_along(face[near].mean(axis=0), axis, focal_px, spacing, face[:, 2].mean())
+            normal = sign * axis
+            face_centre = centre + normal * edge_m / 2
+            cosine = max(0.0, float(-face_centre @ normal / np.linalg.norm(face_centre)))
+            inset, inset_sigma = _end_inset(edge_m * cosine / pixel, params)
+            losses.append(inset * pixel)
+            sigmas.append(inset_sigma * pixel)
+        midpoints.append(midpoint - (losses[0] - losses[1]) / 2)
+        lengths.append(length + sum(losses))
+        spacings.append(spacing)
         counts.append(len(face))
+        end_sigmas.append(np.hypot(*sigmas) / 2 if not np.isclose(losses[0], losses[1], rtol=0.2) else 0.0)
     weights = np.array(counts, dtype=np.float64) / sum(counts)
     moved = centre + float(weights @ midpoints) * axis
     spacing = float(weights @ spacings)
-    unexplained = max(0.0, edge_m - min(lengths) - 2 * params.outline_inset_px * spacing)
+    unexplained = max(0.0, edge_m - min(lengths))
     if unexplained > params.outline_cut_spacings * spacing:
         return moved, float("inf")
-    return moved, float(np.hypot(spacing / OUTLINE_SPACING_SIGMAS, unexplained / np.sqrt(12.0)))
+    uneven = float(weights @ end_sigmas)
+    return moved, float(np.linalg.norm([spacing / OUTLINE_SPACING_SIGMAS, uneven, unexplained / np.sqrt(12.0)]))
 
 
 def _outline_of_face(
@@ -308,13 +384,18 @@ def _outline_of_face(
 
 
 def _outline(
-    points: Sequence[np.ndarray], rotation: np.ndarray, centre: np.ndarray, edge_m: float, params: CubeFitParams
+    points: Sequence[np.ndarray],
+    rotation: np.ndarray,
+    centre: np.ndarray,
+    edge_m: float,
+    params: CubeFitParams,
+    focal_px: float | None,
 ) -> tuple[np.ndarray, np.ndarray, float]:
     """The pose's components no plane fixes, from the faces' outline, and the edge-centre sigma."""
     if len(points) == VISIBLE_FACES:
         return rotation, centre, 0.0
     if len(points) == VISIBLE_FACES - 1:
-        centre, sigma = _outline_along_edge(points, rotation, centre, edge_m, params)
+        centre, sigma = _outline_along_edge(points, rotation, centre, edge_m, params, focal_px)
         return rotation, centre, sigma
     rotation, centre = _outline_of_face(points[0], rotation, centre, params.outline_trim)
     return rotation, centre, float("inf")
@@ -354,6 +435,7 @@ def fit_cube_report(
     position: str,
     edge_m: float = CUBE_EDGE_M,
     params: CubeFitParams | None = None,
+    focal_px: float | None = None,
 ) -> CubeFitReport:
     """Fit the orthogonal cube model to extracted faces; see :func:`fit_cube`."""
     params = params or CubeFitParams()
@@ -381,7 +463,7 @@ def fit_cube_report(
     # (tripod, flying pixels), refit once.
     face_points = [face.points for face in ordered]
     rotation, centre = _solve(face_points, *_initial_pose(ordered, edge_m), edge_m, params)
-    rotation, centre, _ = _outline(face_points, rotation, centre, edge_m, params)
+    rotation, centre, _ = _outline(face_points, rotation, centre, edge_m, params, focal_px)
     kept = [points[_on_cube(points, k, rotation, centre, edge_m, params)] for k, points in enumerate(face_points)]
     removed = total - sum(len(points) for points in kept)
     supported = sum(len(points) >= params.min_face_points for points in kept)
@@ -390,7 +472,7 @@ def fit_cube_report(
                       initial_error)
     if removed:
         rotation, centre = _solve(kept, rotation, centre, edge_m, params)
-    rotation, centre, edge_sigma = _outline(kept, rotation, centre, edge_m, params)
+    rotation, centre, edge_sigma = _outline(kept, rotation, centre, edge_m, params, focal_px)
 
     # Orthogonality is judged on the free planes of the points the model kept: a rod lying along
     # a face tilts that face's first plane, and is gone now.
@@ -425,6 +507,7 @@ def fit_cube(
     position: str,
     edge_m: float = CUBE_EDGE_M,
     params: CubeFitParams | None = None,
+    focal_px: float | None = None,
 ) -> CubeObservation | RejectedObservation:
     """Fit a cube of edge ``edge_m`` metres with exactly orthogonal faces to one to three extracted planes.
 
@@ -433,9 +516,11 @@ def fit_cube(
     metres, point-to-model RMS; with two faces ``edge_centre_sigma_m`` from the outline, see the
     module docstring) or a :class:`RejectedObservation` whose reason a user can act on ("too few
     cube points (812 < 1500)", "no cube faces found (none with 150 points or more)", "faces not
-    orthogonal (angle 71.3 deg)", "fit residual too large (9.2 mm)").
+    orthogonal (angle 71.3 deg)", "fit residual too large (9.2 mm)"). ``focal_px``: the depth
+    camera's focal length in pixels, for the outline of a two-face view (the pixels segmentation
+    takes off its ends); without, the cloud's point spacing stands for a pixel.
     """
-    return fit_cube_report(faces, serial, position, edge_m, params).result
+    return fit_cube_report(faces, serial, position, edge_m, params, focal_px).result
 
 
 def sample_visible_faces(

@@ -121,7 +121,8 @@ def observe_cube_with_diagnostics(
             return reject(f"too few cube points ({len(cloud)} < {params.cube.min_points})", mask=mask, cloud=cloud)
         faces = extract_faces(cloud.points, cloud.normals, params.faces, np.random.default_rng(seed))
         watch.lap("faces")
-        report = fit_cube_report(faces, serial, position, edge_m, _cube_params(params))
+        focal_px = float(np.sqrt(frame.depth_intrinsics.fx * frame.depth_intrinsics.fy))
+        report = fit_cube_report(faces, serial, position, edge_m, _cube_params(params), focal_px)
         watch.lap("cube")
         result = report.result
         if isinstance(result, CubeObservation):

@@ -204,6 +204,20 @@ def test_a_level_camera_sees_two_faces_and_the_outline_places_the_cube_along_the
     assert centre_m < observation.edge_centre_sigma_m < 0.002
 
 
+@pytest.mark.parametrize("above_m", [0.20, 0.21, 0.22, 0.23])
+def test_looking_up_at_a_grazing_bottom_face_the_outline_ends_differ(above_m: float) -> None:
+    # The cube above the camera: its bottom face is turned 4-5 deg towards it, too thin to count as
+    # a face, so the side faces reach the bottom edge while their top end is a silhouette.
+    rng = np.random.default_rng(3)
+    depth_from_cube = make_transform(Rotation.from_euler("y", 40, degrees=True), [0.0, -above_m, 1.1])
+    observation = observe_cube(render_burst([cube_box(depth_from_cube)], rng), "p")
+    assert isinstance(observation, CubeObservation), observation
+    assert len(observation.faces) == 2 and observation.pose_known
+    # Measured: 0.4-1.3 mm off along the edge (8 mm without the ends' insets), sigma 2.0-2.7 mm.
+    assert pose_errors(observation, depth_from_cube)[1] < 0.002
+    assert 0.0017 < observation.edge_centre_sigma_m < 0.004
+
+
 def test_an_occluded_outline_keeps_the_planes_and_drops_the_centre_along_the_edge() -> None:
     rng = np.random.default_rng(14)
     depth_from_cube = make_transform(Rotation.from_euler("y", 45, degrees=True), [0.0, 0.0, 1.1])
