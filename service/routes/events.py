@@ -11,6 +11,7 @@ from service.deps import OperatorDep, StoreDep
 from service.events import event_stream, start_after
 from service.schemas import READ_ERRORS
 
+SQLITE_MAX_INTEGER = 2**63 - 1  # event ids are SQLite integers: a larger "after" is a 422, not a 500
 router = APIRouter(prefix="/api", tags=["events"], responses=READ_ERRORS)
 
 
@@ -20,7 +21,7 @@ async def events(
     request: Request,
     _: OperatorDep,
     store: StoreDep,
-    after: Annotated[int | None, Query(ge=0)] = None,
+    after: Annotated[int | None, Query(ge=0, le=SQLITE_MAX_INTEGER)] = None,
     follow: bool = True,
     last_event_id: Annotated[str | None, Header()] = None,
 ) -> StreamingResponse:
