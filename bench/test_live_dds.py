@@ -28,13 +28,13 @@ import signal
 import statistics
 import threading
 import time
+import warnings
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pytest
-from fastapi.testclient import TestClient
 
 from bench.conftest import record
 from calibration.metrics import ground_truth_errors
@@ -49,7 +49,11 @@ from service.settings import load_settings
 from service.store import Role, open_store
 from tests.dds_booth import camera_hosts, free_domain
 
-pytestmark = pytest.mark.bench
+with warnings.catch_warnings():  # starlette prefers httpx2; httpx is what this project installs
+    warnings.filterwarnings("ignore", message="Using `httpx` with `starlette.testclient`")
+    from fastapi.testclient import TestClient
+
+pytestmark = [pytest.mark.bench, pytest.mark.timeout(3600)]
 
 FPS = 15  # a 2-core host carries 12 cameras at 6-15 fps
 CAPTURE_TOML = f"""
@@ -171,6 +175,7 @@ def test_live_booth_over_dds(service: dict[str, Any], standard_set: Path) -> Non
     figures["all_streaming_s"] = round(wait_for(
         lambda: all(h.state == CameraState.READY for h in backend.health().values()), "every camera streaming"), 1)
     figures["bandwidth_plan"] = backend.plan().describe()
+    print(f"all streaming after {figures['all_streaming_s']} s", flush=True)
     session = client.post("/api/sessions", json={"name": "live over DDS"}, headers=headers).json()["id"]
     positions = sorted(open_recording_set(standard_set).positions)
     before = {serial: (s.starts, s.stops, s.restarts) for serial, s in backend.streams().items()}
@@ -186,6 +191,7 @@ def test_live_booth_over_dds(service: dict[str, Any], standard_set: Path) -> Non
                                    headers=headers)
             captures_s.append(time.monotonic() - asked)
             loads.append(load())
+            print(f"{position}: {captures_s[-1]:.2f} s (load {loads[-1]:.1f})", flush=True)
             assert response.status_code == 201, response.text
             body = response.json()
             assert all(camera["ok"] for camera in body["cameras"]), body

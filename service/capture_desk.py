@@ -32,7 +32,7 @@ from cameras.isolation import IsolatedPool
 from cameras.recording_set import GROUND_TRUTH_FILE
 from service.errors import CaptureBusyError, CaptureFailedError, IdempotencyMismatchError, NoFrameError
 from service.exports import write_text_atomically
-from service.previews import Preview, render_preview
+from service.previews import Preview, PreviewChecks
 from service.simulated_booth import simulated_ground_truth
 from service.store import IdempotentRequest, NotFoundError, SessionRecord, Store
 
@@ -99,10 +99,8 @@ class CaptureDesk:
         self.min_free_bytes = min_free_bytes
         self.extractor = extractor
         self._gate = CameraGate()
-        # the rendered preview of each camera's latest frame, in memory only: segmenting and fitting
-        # the cube again for every refresh of an unchanged frame is what slowed the page's first load
-        self._previews: dict[str, tuple[tuple[int, float], Preview]] = {}  # serial -> (frame number, stamp)
-        self._previews_lock = threading.Lock()
+        # each camera's newest cube check, in memory only (a check segments and fits the cube)
+        self._previews = PreviewChecks(feature_params, backend.booth.cube_edge_m)
 
     def create_session(self, kind: str = "full", name: str = "") -> SessionRecord:
         session = self.store.create_session(kind, name)
@@ -118,7 +116,7 @@ class CaptureDesk:
         ``request``: the Idempotency-Key request it answers, recorded with the position."""
         session = self.store.session(session_id)
         folder = self.sessions_dir / session.folder
-        with self._gate.capture(f"a capture of height {height} for session {session_id}"):
+        with self._gate.capture(f"a capture of height {height} for session {session_id}"), self._previews.held():
             capture_id = uuid.uuid4().hex
             try:
                 self.store.add_event("capture", {"session_id": session_id, "height": height, "status": "running",
@@ -216,21 +214,16 @@ class CaptureDesk:
 
     def preview(self, serial: str) -> Preview:
         """The camera's preview: its latest frame (a live camera's newest streamed one, a simulated
-        booth's last captured one), rendered once per frame."""
-        booth = self.backend.booth
-        if serial not in booth.serials:
+        booth's last captured one), with the newest cube check drawn (a simulated frame's own)."""
+        if serial not in self.backend.booth.serials:
             raise NotFoundError(f"camera {serial} is not in this booth")
         frame = self.backend.latest_frame(serial)
         if frame is None:
             waiting = ("it has not streamed a settled frame yet" if self.backend.name == "live"
                        else f"capture a position first ({self.backend.name} booth: previews show the last capture)")
             raise NoFrameError(f"camera {serial} has no frame yet: {waiting}")
-        key = (frame.depth_frame_number, frame.depth_timestamp_ms)
-        with self._previews_lock:
-            cached = self._previews.get(serial)
-        if cached is not None and cached[0] == key:
-            return cached[1]
-        preview = render_preview(frame, self.feature_params, booth.cube_edge_m)
-        with self._previews_lock:
-            self._previews[serial] = (key, preview)
-        return preview
+        return self._previews.preview(frame, wait=self.backend.name != "live")
+
+    def close(self) -> None:
+        """Stop the background cube checks of previews."""
+        self._previews.close()

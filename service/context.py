@@ -36,6 +36,7 @@ class ServiceContext:
 
     def close(self) -> None:
         self.worker.close(wait=False)
+        self.desk.close()
         self.backend.close()
         if self.desk.extractor is not None:
             self.desk.extractor.shutdown()

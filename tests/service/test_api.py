@@ -242,22 +242,22 @@ def test_cameras_list_with_status_and_a_private_uncached_preview(booth: Booth) -
     assert booth.client.get("/api/cameras/000000000000/preview", headers=booth.operator).status_code == 404
 
 
-def test_an_unchanged_frame_is_not_rendered_again(booth: Booth, monkeypatch: pytest.MonkeyPatch) -> None:
-    import service.capture_desk  # noqa: PLC0415
+def test_an_unchanged_frame_is_not_checked_again(booth: Booth, monkeypatch: pytest.MonkeyPatch) -> None:
+    import service.previews  # noqa: PLC0415
 
-    renders: list[str] = []
-    real_render = service.capture_desk.render_preview
+    checks: list[str] = []
+    real_check = service.previews.check_cube
 
-    def counting_render(frame: Any, *args: Any) -> Any:
-        renders.append(frame.serial)
-        return real_render(frame, *args)
+    def counting_check(frame: Any, *args: Any) -> Any:
+        checks.append(frame.serial)
+        return real_check(frame, *args)
 
-    monkeypatch.setattr(service.capture_desk, "render_preview", counting_render)
+    monkeypatch.setattr(service.previews, "check_cube", counting_check)
     first = booth.client.get("/api/cameras/213622070103/preview", headers=booth.operator)
     again = booth.client.get("/api/cameras/213622070103/preview", headers=booth.operator)
 
     assert first.status_code == again.status_code == 200 and again.content == first.content
-    assert renders.count("213622070103") <= 1  # at most the first request segments the frame
+    assert checks.count("213622070103") <= 1  # at most the first request segments the frame
 
 
 def test_errors_are_problem_json(booth: Booth) -> None:
