@@ -180,7 +180,7 @@ def test_live_booth_over_dds(service: dict[str, Any], standard_set: Path) -> Non
     positions = sorted(open_recording_set(standard_set).positions)
     before = {serial: (s.starts, s.stops, s.restarts) for serial, s in backend.streams().items()}
 
-    captures_s, loads = [], []
+    captures_s, loads, frames_s, stillness_s = [], [], [], []
     with Page(client, headers, booth.serials) as page:
         page_open = time.monotonic()
         for position in positions:
@@ -191,6 +191,8 @@ def test_live_booth_over_dds(service: dict[str, Any], standard_set: Path) -> Non
                                    headers=headers)
             captures_s.append(time.monotonic() - asked)
             loads.append(load())
+            frames_s.append(backend.last_capture_s["frames"])
+            stillness_s.append(backend.last_capture_s["stillness"])
             print(f"{position}: {captures_s[-1]:.2f} s (load {loads[-1]:.1f})", flush=True)
             assert response.status_code == 201, response.text
             body = response.json()
@@ -204,6 +206,9 @@ def test_live_booth_over_dds(service: dict[str, Any], standard_set: Path) -> Non
         "captures": len(captures_s),
         "capture_s": {"median": round(statistics.median(captures_s), 2), "max": round(max(captures_s), 2),
                       "min": round(min(captures_s), 2)},
+        "of_which_frames_s": {"median": round(statistics.median(frames_s), 2), "max": round(max(frames_s), 2)},
+        "of_which_stillness_s": {"median": round(statistics.median(stillness_s), 2),
+                                 "max": round(max(stillness_s), 2)},
         "preview_hz_per_camera": {"min": round(min(rates.values()), 2), "median": round(statistics.median(
             rates.values()), 2)},
         "preview_statuses": statuses,

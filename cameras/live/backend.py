@@ -93,6 +93,7 @@ class LiveBackend:
         self._notes: dict[str, str] = {}  # serial -> what the monitor did about it (a reset, a refused reset)
         self._quarantine: dict[str, tuple[float, int]] = {}  # serial -> (left out until, crashes so far)
         self._clock = clock
+        self.last_capture_s: dict[str, float] = {}  # the last capture's seconds: "frames", "stillness"
 
     @property
     def booth(self) -> BoothConfig:
@@ -288,11 +289,17 @@ class LiveBackend:
         outcomes |= {serial: CameraProcessError(serial, self._left_out(serial)) for serial in targets
                      if serial in self._booth.serials and self._left_out(serial)}
         self._capturing = set(known)
+        started = time.perf_counter()
         try:
             outcomes |= self._collect(known, frames)
         finally:
             self._capturing = set()
+        collected = time.perf_counter()
         outcomes |= self._stillness(outcomes)
+        self.last_capture_s = {"frames": collected - started, "stillness": time.perf_counter() - collected}
+        log.info("captured %d of %d cameras: frames %.2f s, stillness check %.2f s",
+                 sum(isinstance(o, Recording) for o in outcomes.values()), len(targets),
+                 self.last_capture_s["frames"], self.last_capture_s["stillness"])
         return [CameraResult(serial, recording=o) if isinstance(o, Recording) else CameraResult(serial, error=o)
                 for serial, o in ((serial, outcomes[serial]) for serial in targets)]
 
