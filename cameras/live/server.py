@@ -27,7 +27,7 @@ from calibration.rgbd import RGBDFrame
 from cameras.errors import CameraDeviceError, CameraError, CameraUnavailableError, FrameTimeoutError
 from cameras.interface import StreamProfile
 from cameras.live.faults import DeviceTracker, Problem, ProblemKind, map_sdk_error
-from cameras.live.plan import BandwidthPlan, CaptureGroup, plan_bandwidth, usb_controller_of
+from cameras.live.plan import NETWORK, BandwidthPlan, CaptureGroup, plan_bandwidth, usb_controller_of
 from cameras.live.streams import CameraStream, Collector, StartGate, StreamState, StreamStatus
 from cameras.live.timing import LiveTiming
 from cameras.playback import device_info
@@ -379,10 +379,12 @@ class CameraServer:
         timing = request.timing
         status = stream.status()
         listed = self._tracker.listed(serial)
-        if status.sdk_call and self._stuck(stream, status, timing, listed):
+        networked = listed_device is not None and listed_device.controller == NETWORK
+        came_back = self._tracker.appearances(serial) != retry.appearance
+        if status.sdk_call and self._stuck(stream, status, timing, listed, networked and not came_back):
             return
         if status.state in (StreamState.SETTLING, StreamState.STREAMING):
-            self._supervise_streaming(stream, status, retry, timing, listed)
+            self._supervise_streaming(stream, status, retry, timing, listed, networked)
             return
         if status.state == StreamState.STARTING:
             return
@@ -423,8 +425,16 @@ class CameraServer:
             retry.next_s = at_s + min(timing.retry_max_s, 2.0 ** retry.attempts)
 
     def _supervise_streaming(
-        self, stream: CameraStream, status: StreamStatus, retry: _Retry, timing: LiveTiming, listed: bool
+        self, stream: CameraStream, status: StreamStatus, retry: _Retry, timing: LiveTiming, listed: bool,
+        networked: bool,
     ) -> None:
+        """A streaming camera that went silent: gone from the list, its host silent (DDS), or stalled.
+
+        A silent DDS camera is not restarted while it is still listed: librealsense can keep a
+        SIGKILLed host's devices listed for a minute, and starting a pipeline on one blocks the
+        whole camera process (``start`` holds the GIL) until its control request times out. Its
+        pipeline resumes when the host is back; a host that came back as a new device is started anew.
+        """
         now = time.monotonic()
         if status.state == StreamState.STREAMING and status.silent_s <= timing.frame_timeout_s:
             retry.attempts, retry.next_s, retry.reset_wanted, retry.given_at_s = 0, 0.0, False, None
@@ -432,20 +442,27 @@ class CameraServer:
             stream.fail(Problem(ProblemKind.DISCONNECTED, "disconnected while streaming",
                                 "check its cable; it streams again once it is back"))
             stream.restart("it left the device list")
+        elif networked and status.silent_s > timing.frame_timeout_s:
+            stream.fail(Problem(ProblemKind.DISCONNECTED, f"its camera-host has sent no frame for "
+                                f"{status.silent_s:.0f} s (stopped, or the network is down)",
+                                "check its camera-host PC and the network; it streams again once it sends"))
         elif status.silent_s > timing.stall_s:
             stream.fail(Problem(ProblemKind.STALLED, f"no frame for {status.silent_s:.1f} s",
                                 "its stream is restarted; replug it if this persists"))
             stream.restart(f"no frame for {status.silent_s:.1f} s")
             retry.next_s = now + min(timing.retry_max_s, 2.0 ** retry.attempts)
 
-    def _stuck(self, stream: CameraStream, status: StreamStatus, timing: LiveTiming, listed: bool) -> bool:
-        """Handle a reader inside one SDK call for too long; True when it is (then nothing else is done)."""
+    def _stuck(self, stream: CameraStream, status: StreamStatus, timing: LiveTiming, listed: bool,
+               host_silent: bool) -> bool:
+        """Handle a reader inside one SDK call for too long; True when it is (then nothing else is done).
+        ``host_silent``: a DDS camera whose host has not come back as a new device since its start:
+        its reader is left waiting (a new one would start a pipeline on a dead host, see above)."""
         limits = {"try_wait_for_frames": timing.stuck_s, "start": timing.start_timeout_s + timing.ipc_margin_s,
                   "configure": timing.start_timeout_s, "stop": timing.stop_timeout_s + timing.ipc_margin_s}
         if status.in_sdk_s <= limits.get(status.sdk_call, timing.start_timeout_s):
             return False
         if status.sdk_call == "try_wait_for_frames":
-            if not listed or not self._tracker.usable(stream.serial):
+            if not listed or not self._tracker.usable(stream.serial) or host_silent:
                 stream.fail(Problem(ProblemKind.DISCONNECTED, "disconnected while streaming (its wait is blocked)",
                                     "check its cable or its camera-host; it streams again once it is back"))
                 return True

@@ -326,7 +326,7 @@ class CameraStream:
     def fail(self, problem: Problem) -> None:
         """Record a problem found outside the reader (e.g. by enumeration)."""
         with self._lock:
-            if self._problem != problem:
+            if self._problem is None or self._problem.kind != problem.kind:  # its detail may count seconds
                 log.warning("camera %s: %s", self.serial, problem.describe())
             self._problem = problem
             if self._state == StreamState.IDLE:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-START_TIMEOUT_S = 10.0  # pipeline.start on a D4xx takes 1-3 s, longer just after a reset or on a busy DDS link
+START_TIMEOUT_S = 15.0  # a D4xx starts in 1-3 s (more after a reset); a DDS start waits up to 10 s for its host
 STOP_TIMEOUT_S = 5.0  # stop() returns within about 0.5 s; much longer is librealsense's known deadlock
 ENUMERATE_TIMEOUT_S = 5.0  # query_devices answers in well under a second unless a device is wedged
 PROCESS_START_TIMEOUT_S = 30.0  # spawning and importing pyrealsense2 + numpy on a busy booth PC

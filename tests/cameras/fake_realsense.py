@@ -80,7 +80,8 @@ class FakeBooth:
     unplugged, the wait never returns, even after the camera is back (until the state file says
     ``"release": true``, so a test can end the thread); ``exposure_metadata``:
     frames report an actual exposure that converges over :data:`EXPOSURE_STEPS` frames;
-    ``read_only_options``: options every sensor reports read-only (a DDS device's depth units).
+    ``read_only_options``: options every sensor reports read-only (a DDS device's depth units);
+    ``dds``: cameras listed as served over DDS (connection type "DDS", a topic root as port).
     """
 
     serials: tuple[str, ...] = BOOTH_SERIALS
@@ -101,6 +102,7 @@ class FakeBooth:
     wedged_wait: tuple[str, ...] = ()
     exposure_metadata: bool = False
     read_only_options: tuple[str, ...] = ()
+    dds: tuple[str, ...] = ()
 
 
 def fake_images(serial: str) -> tuple[np.ndarray, np.ndarray]:
@@ -247,9 +249,9 @@ class FakeDevice:
             "firmware_version": "05.16.00.01",
             "product_id": "0AD3",
             "usb_type_descriptor": dict(self.rs.spec.usb_types).get(self.serial, "3.2"),
-            "physical_port": dict(self.rs.spec.ports).get(self.serial,
-                                                          USB_PORT.format(index=index + 1, node=2 * index)),
-            "connection_type": "USB",
+            "physical_port": dict(self.rs.spec.ports).get(self.serial, USB_PORT.format(index=index + 1, node=2 * index))
+            if self.serial not in self.rs.spec.dds else f"realsense/D415_{self.serial}",
+            "connection_type": "DDS" if self.serial in self.rs.spec.dds else "USB",
         }
         return values[name]
 

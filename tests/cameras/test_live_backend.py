@@ -620,6 +620,25 @@ def test_a_stalled_camera_has_its_stream_restarted_and_the_others_are_left_alone
     assert all(streams(server)[s].restarts == 0 and streams(server)[s].starts == 1 for s in others)
 
 
+def test_a_silent_dds_camera_still_listed_is_reported_and_never_restarted(open_server: Any, tmp_path: Path) -> None:
+    usb, starts = tmp_path / "usb.json", tmp_path / "starts.log"
+    silent, usb_camera = BOOTH_SERIALS[:2]
+    spec = FakeBooth(serials=(silent, usb_camera), dds=(silent,), usb_state=str(usb), start_log=str(starts))
+    server, _ = open_server(spec)
+    wait_for(lambda: all_streaming(server, (silent, usb_camera)), "both cameras streaming")
+    assert server.status().plan.controllers[0].controller == NETWORK
+
+    write_state(usb, stalled=[silent])  # its host stopped sending; librealsense still lists the device
+    problem = wait_for(lambda: (p := problem_of(server, silent)) and p.kind == ProblemKind.DISCONNECTED and p,
+                       "the silent DDS camera reported")
+    time.sleep(3 * QUICK_TIMING.stall_s)  # long past the stall that restarts a USB camera
+    assert "camera-host has sent no frame" in problem.detail
+    assert log_lines(starts, "start").count(silent) == 1, "a pipeline is never started on a host that sends nothing"
+    write_state(usb)
+    wait_for(lambda: all_streaming(server, (silent, usb_camera)), "streaming again on the same pipeline")
+    assert streams(server)[silent].restarts == 0
+
+
 def test_a_wait_blocked_on_a_lost_camera_never_blocks_the_others(open_server: Any, tmp_path: Path) -> None:
     usb = tmp_path / "usb.json"
     lost, *others = BOOTH_SERIALS
