@@ -249,7 +249,8 @@ class CameraOut(BaseModel):
     last_frame_time_s: float | None
     dropped_frames: int
     temperature_c: float | None
-    detail: str
+    detail: str  # what is wrong with the camera ("" when nothing is)
+    action: str = ""  # what to do about it
 
 
 class TokenOut(BaseModel):

@@ -22,15 +22,18 @@ export const STATES = {
   error: { symbol: "!", text: "Error" },
 };
 
+/** What is wrong with a camera and what to do about it, as its health says. */
+const why = (health) => [health.detail, health.action].filter(Boolean).join(": ");
+
 /**
  * The state of one camera from its health, its latest capture summary and its latest preview.
  * Returns {kind, reason}. Disconnected and errors win over what the last image showed.
  */
 export function tileState({ health, capture, preview }) {
   if (health && health.connected === false) {
-    return { kind: "disconnected", reason: health.detail || "the camera is not enumerated (unplugged?)" };
+    return { kind: "disconnected", reason: why(health) || "the camera is not enumerated (unplugged?)" };
   }
-  if (health && health.state === "failed") return { kind: "error", reason: health.detail || "its last capture failed" };
+  if (health && health.state === "failed") return { kind: "error", reason: why(health) || "its last capture failed" };
   if (capture && capture.error) return { kind: "error", reason: capture.error };
   if (preview?.status === "error") return { kind: "error", reason: preview.reason };
   if (preview?.status === "ok") {

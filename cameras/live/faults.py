@@ -201,12 +201,6 @@ class ResetPolicy:
             now = self._clock()
             return sum(1 for stamp in self._resets.get(serial, ()) if stamp > now - SECONDS_PER_DAY)
 
-    def exhausted(self, serial: str) -> bool:
-        """Whether ``serial`` has used its resets of the last 24 h, or its one reset of this failure."""
-        with self._lock:
-            reset_now = serial in self._reset_this_failure
-        return reset_now or self.resets_today(serial) >= self._max_per_day
-
 
 class DeviceTracker:
     """Which cameras may be used: listed with all their sensors, and, after having gone (unplug,

@@ -332,12 +332,6 @@ class CameraStream:
             if self._state == StreamState.IDLE:
                 self._state = StreamState.FAILED
 
-    def clear_problem(self) -> None:
-        with self._lock:
-            self._problem = None
-            if self._state == StreamState.FAILED:
-                self._state = StreamState.IDLE
-
     # -- captures and previews -----------------------------------------------------------------
 
     def add_collector(self, frames: int) -> Collector:

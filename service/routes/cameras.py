@@ -19,16 +19,16 @@ def list_cameras(_: OperatorDep, context: ContextDep) -> Page[CameraOut]:
         row, col = booth.position_of(serial) if serial in booth.serials else (None, None)
         cameras.append(CameraOut(serial=serial, row=row, col=col, state=str(health.state), connected=health.connected,
                                  last_frame_time_s=health.last_frame_time_s, dropped_frames=health.dropped_frames,
-                                 temperature_c=health.temperature_c, detail=health.detail))
+                                 temperature_c=health.temperature_c, detail=health.detail, action=health.action))
     return Page.of(cameras)
 
 
 PREVIEW_RESPONSES = {
     **problem_responses(404),
     200: {"content": {"image/jpeg": {}},
-          "description": "colour with the cube mask drawn; X-Three-Faces: whether 3 faces are seen (while a capture "
-                         "runs on the live booth: the camera's last frame)"},
-    503: {"description": "the live booth's cameras are busy and this camera has no earlier frame; see Retry-After"},
+          "description": "the camera's newest frame, colour with the cube region drawn; X-Three-Faces: whether the "
+                         "newest cube check of this camera saw 3 faces"},
+    503: {"description": "the live booth's camera process is restarting, or the camera has no colour stream"},
 }
 
 

@@ -337,7 +337,6 @@ def test_one_reset_per_failure_until_it_streams_again() -> None:
 
     assert policy.claim("a")
     assert not policy.claim("a"), "a second reset within the same failure"
-    assert policy.exhausted("a")
     assert policy.claim("b"), "the cap is per camera"
     policy.succeeded("a")
     assert policy.claim("a")
