@@ -326,17 +326,11 @@ class CameraStream:
     def fail(self, problem: Problem) -> None:
         """Record a problem found outside the reader (e.g. by enumeration)."""
         with self._lock:
-            if self._problem != problem:
+            if self._problem is None or self._problem.kind != problem.kind:  # its detail may count seconds
                 log.warning("camera %s: %s", self.serial, problem.describe())
             self._problem = problem
             if self._state == StreamState.IDLE:
                 self._state = StreamState.FAILED
-
-    def clear_problem(self) -> None:
-        with self._lock:
-            self._problem = None
-            if self._state == StreamState.FAILED:
-                self._state = StreamState.IDLE
 
     # -- captures and previews -----------------------------------------------------------------
 
