@@ -56,6 +56,9 @@ OBSERVED_LIMIT = 0.05  # a direction with a sigma below this (m or rad) counts a
 # capture is taken as about what the default method measures on the virtual booth's held-out positions.
 DEFAULT_CALIBRATION_MM = 0.5
 DEFAULT_CALIBRATION_DEG = 0.05
+# A view that fixes only planes and lies this far off the cube is not the cube (see _implausible).
+PLAUSIBLE_PARTIAL_MM = 100.0
+PLAUSIBLE_PARTIAL_DEG = 10.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -278,6 +281,22 @@ def _rms_norms(covariance: np.ndarray, observed: np.ndarray) -> tuple[float, flo
     )
 
 
+def _implausible(observation: CubeObservation, capture: _Capture) -> str | None:
+    """Why a view that fixes only planes (one face, or two with a cut outline) is not the parked
+    cube, or None: a green patch elsewhere (a towel, a box) seen as a face lies far off every face
+    of it, where a knock big enough to move a face that far would have turned the cube out of view."""
+    if observation.pose_known:
+        return None
+    distance_mm = float(np.linalg.norm(capture.delta[3:]) * M_TO_MM)
+    angle_deg = float(np.degrees(np.linalg.norm(capture.delta[:3])))
+    if distance_mm <= PLAUSIBLE_PARTIAL_MM and angle_deg <= PLAUSIBLE_PARTIAL_DEG:
+        return None
+    return (
+        f"its {len(observation.faces)}-face view lies {distance_mm:.0f} mm / {angle_deg:.1f} deg off the cube the "
+        "others fix: something else green, not the parked cube"
+    )
+
+
 def _consistent(cubes: Mapping[str, _Cube], params: DriftParams) -> list[str]:
     """The cameras at one capture whose cubes agree: the one most significantly off the others is
     left out, in turn, while one is beyond ``params.significance`` (so a bumped camera does not
@@ -342,16 +361,25 @@ def measure_drift(
     """
     calibration = calibration or {}
     captures: dict[str, list[_Capture]] = {serial: [] for serial in serials}
+    implausible: dict[str, str] = {}
     for by_serial in _cubes(observations, transforms, calibration, params).values():
         consistent = _consistent({s: c for s, c in by_serial.items() if anchors is None or s in anchors}, params)
         for serial, own in by_serial.items():
             others = [by_serial[other] for other in consistent if other != serial]
-            if len(others) >= params.min_others and serial in captures:
-                captures[serial].append(_capture(own, others))
+            if len(others) < params.min_others or serial not in captures:
+                continue
+            capture = _capture(own, others)
+            reason = _implausible(own.observation, capture)
+            if reason is None:
+                captures[serial].append(capture)
+            else:
+                implausible[serial] = reason
     drift = {}
     for serial in serials:
         if captures[serial]:
             drift[serial] = _combine(serial, captures[serial])
+        elif serial in implausible:
+            drift[serial] = CameraDrift(serial, None, None, 0, note=implausible[serial])
         else:
             seen = any(o.serial == serial for o in observations)
             note = (

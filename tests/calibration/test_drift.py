@@ -137,6 +137,17 @@ def test_a_one_face_view_checks_the_directions_its_plane_fixes() -> None:
     assert not moved_cameras(drift, THRESHOLD_MM, THRESHOLD_DEG)
 
 
+def test_a_green_patch_seen_as_one_face_is_not_taken_for_a_knock() -> None:
+    booth = make_level_booth(0)
+    observation = next(o for o in booth.observations if len(o.faces) == 1 and len(parked(booth, o.position)) >= 6)
+    towel = make_transform(np.eye(3), -observation.faces[0].normal * 0.3)  # the same patch, 0.3 m behind the face
+    capture = [perturb(o, towel) if o is observation else o for o in parked(booth, observation.position)]
+    drift = measure_drift(capture, booth.truth, serials(booth), calibration(booth))
+    assert not drift[observation.serial].measured
+    assert "something else green" in drift[observation.serial].note
+    assert not moved_cameras(drift, THRESHOLD_MM, THRESHOLD_DEG)
+
+
 def test_a_second_bumped_camera_does_not_drag_the_others() -> None:
     booth = make_level_booth(1)
     position = max(booth.world_from_cube, key=lambda p: len(parked(booth, p)))
