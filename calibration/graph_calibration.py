@@ -61,6 +61,7 @@ from calibration.transforms import check_transform, invert_transform
 
 METHOD = "paper"
 CUBE_POSES_STAGE = "cube_poses"  # the link of a camera placed on the cube poses, from the booth reference
+PARTIAL_OUTLIER_PREFIX = "partial view"  # how the reasons of partial views left out begin
 MIN_PARTIAL_WITNESSES = 2  # two-face views that must agree on a cube before a third is judged by it
 LOCAL_OPTIMISATION_ROUNDS = 5  # refit-and-rescore rounds after RANSAC; inlier sets settle in 1-2
 # Dijkstra treats zero weights as missing edges; noise-free edges can score exactly zero.
@@ -681,8 +682,8 @@ def partial_outliers(
             distance_m, angle_rad = _disagreement(observation, transforms[serial], *cubes[position])
             if distance_m > distance_limit_m or angle_rad > angle_limit_rad:
                 reason = (
-                    f"its {len(observation.faces)}-face view disagrees with the cube the other cameras fix here "
-                    f"({distance_m * M_TO_MM:.1f} mm / {np.degrees(angle_rad):.2f} deg)"
+                    f"{PARTIAL_OUTLIER_PREFIX}: its {len(observation.faces)}-face view disagrees with the cube the "
+                    f"other cameras fix here ({distance_m * M_TO_MM:.1f} mm / {np.degrees(angle_rad):.2f} deg)"
                 )
                 outliers.append(
                     OutlierObservation(serial, position, reason, distance_m * M_TO_MM, float(np.degrees(angle_rad)))

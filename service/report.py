@@ -9,6 +9,7 @@ import numpy as np
 from matplotlib.figure import Figure  # no pyplot: reports render headless with no global state
 
 from calibration.booth_frame import BoothFrame
+from calibration.graph_calibration import PARTIAL_OUTLIER_PREFIX
 from calibration.metrics import M_TO_MM, GroundTruthErrors, GroupMetrics, ground_truth_errors
 from calibration.refinement import OUTLIER_PREFIX
 from calibration.uncertainty import UNCHECKED
@@ -103,6 +104,8 @@ def _table1(groups: list[GroupMetrics]) -> list[str]:
 
 
 def _outlier_stage(reason: str) -> str:
+    if reason.startswith(PARTIAL_OUTLIER_PREFIX):
+        return "partial-view outlier"
     return "global solve outlier" if reason.startswith(OUTLIER_PREFIX) else "RANSAC outlier"
 
 

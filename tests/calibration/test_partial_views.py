@@ -142,7 +142,7 @@ def test_a_green_patch_seen_as_one_face_is_an_outlier() -> None:
     observations = [moved if o is towel else o for o in booth.observations]
     result = calibrate_paper(observations, booth.rows)
     outlier = next(o for o in result.outliers if (o.serial, o.position) == (towel.serial, towel.position))
-    assert "1-face view disagrees with the cube the other cameras fix" in outlier.reason
+    assert outlier.reason.startswith("partial view: its 1-face view disagrees with the cube the other cameras fix")
     assert outlier.distance_mm == pytest.approx(TOWEL_OFFSET_M * 1000, abs=5.0)
     assert not result.uncalibrated
 
