@@ -9,6 +9,15 @@ reference camera is the identity and every other camera of the row is placed by 
 it, or else by the lowest-error path within the row. Inter-row: each row is tied to the adjacent,
 already placed row (row 2 to row 1, row 3 to row 2) through the lowest-error camera pair between
 them. Bad data never raises: what cannot be calibrated is reported with a reason.
+
+The row chains use complete (three-face) observations, as the paper does. Beyond the paper, every
+camera they leave out (too few three-face positions shared with a row neighbour, a row not
+linked) is then placed on the cube poses the placed cameras fix, like one end of a camera pair
+whose other end is the reference frame: RANSAC over its positions seen with two or three faces
+(a two-face view's centre along its edge comes from the outline, see ``calibration.cube_fit``),
+so through any calibrated camera of any row, round after round as more are placed. Partial
+views of placed cameras that disagree with the cube the others fix (a green towel seen as one
+face) are outliers; one-face views get their symmetry from their position's cube pose.
 """
 
 from __future__ import annotations
@@ -797,21 +806,7 @@ def calibrate_paper(
     edges = build_edges(complete, layout, params)
     transforms, reasons, links, row_references = _solve(layout, booth_reference, complete, edges)
     outliers = [o for o in find_outliers(complete, edges) if o.serial in transforms]
-    if not transforms and any(o.pose_known for o in by_camera[booth_reference].values()):
-        transforms = {booth_reference: np.eye(4)}
-        reasons = {s: f"the reference camera {booth_reference} saw no position with three faces" for s in order[1:]}
-    transforms, placements = place_through_cube_poses(
-        by_camera, transforms, order, params, {(o.serial, o.position) for o in outliers}
-    )
-    for serial, placement in placements.items():
-        if placement.usable:
-            links.append(placement.link(CUBE_POSES_STAGE, booth_reference, serial))
-            reasons.pop(serial, None)
-            outliers.extend(_placement_outliers(placement))
-        else:
-            earlier = reasons.get(serial, "not reached by the calibration graph")
-            reasons[serial] = f"{earlier}; nor on the cube poses of the calibrated cameras: {placement.reason}"
-    outliers.extend(partial_outliers(by_camera, transforms, order, params, {(o.serial, o.position) for o in outliers}))
+    transforms = _place_the_rest(by_camera, transforms, reasons, links, outliers, order, params)
     excluded = {(o.serial, o.position) for o in outliers}
     valid = [o for by_position in by_camera.values() for o in by_position.values()]
     reconstructions = reconstruct_positions([o for o in valid if o.pose_known], transforms, order)
@@ -849,6 +844,38 @@ def calibrate_paper(
         positions=tuple(sorted({o.position for o in valid})),
         edge_m=float(np.median([o.edge_m for o in valid])) if valid else CUBE_EDGE_M,
     )
+
+
+def _place_the_rest(
+    by_camera: Mapping[str, Mapping[str, CubeObservation]],
+    transforms: dict[str, np.ndarray],
+    reasons: dict[str, str],
+    links: list[GraphLink],
+    outliers: list[OutlierObservation],
+    order: Sequence[str],
+    params: GraphParams,
+) -> dict[str, np.ndarray]:
+    """After the row chains: every camera they left out placed on the cube poses (see
+    :func:`place_through_cube_poses`), then the partial views checked against the cube; returns
+    the transforms, extending ``reasons``, ``links`` and ``outliers`` in place."""
+    reference = order[0]
+    if not transforms and any(o.pose_known for o in by_camera[reference].values()):
+        transforms = {reference: np.eye(4)}  # no three faces, yet the reference frame is its own
+        reasons.clear()
+        reasons.update({s: f"the reference camera {reference} saw no position with three faces" for s in order[1:]})
+    transforms, placements = place_through_cube_poses(
+        by_camera, transforms, order, params, {(o.serial, o.position) for o in outliers}
+    )
+    for serial, placement in placements.items():
+        if placement.usable:
+            links.append(placement.link(CUBE_POSES_STAGE, reference, serial))
+            reasons.pop(serial, None)
+            outliers.extend(_placement_outliers(placement))
+        else:
+            earlier = reasons.get(serial, "not reached by the calibration graph")
+            reasons[serial] = f"{earlier}; nor on the cube poses of the calibrated cameras: {placement.reason}"
+    outliers.extend(partial_outliers(by_camera, transforms, order, params, {(o.serial, o.position) for o in outliers}))
+    return transforms
 
 
 def _placement_outliers(placement: EdgeEstimate) -> list[OutlierObservation]:
