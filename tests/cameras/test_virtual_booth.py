@@ -38,7 +38,7 @@ from cameras.virtual_booth.layout import (
     smooth_error_field,
     white_balance_gain,
 )
-from cameras.virtual_booth.render import STEREO_BASELINE_M, srgb_decode, srgb_encode
+from cameras.virtual_booth.render import ALBEDO, STEREO_BASELINE_M, srgb_decode, srgb_encode
 from cameras.virtual_booth.scenario import ColorEffects, DepthError, Occlusion, Scenario, Walls
 
 SEED = 7
@@ -647,7 +647,7 @@ def test_white_balance_casts_grey_with_the_planckian_gains() -> None:
         image, labels = _colour_and_labels(booth, camera.serial, "h01-c1")
         wall = _interior(labels == Material.WALL) & (image.max(axis=-1) < 250)
         ratios = image[wall].sum(axis=0) / image[wall, 1].sum()
-        neutral = np.array(ALBEDO_WALL) / ALBEDO_WALL[1]
+        neutral = np.array(ALBEDO[Material.WALL]) / ALBEDO[Material.WALL][1]  # the wall's own (linear) colour
         np.testing.assert_allclose(ratios, neutral * camera.white_balance_gain, rtol=0.01)
     # a camera that took the light for warmer than it is boosts blue: a cool cast, and the reverse
     warm_guess = white_balance_gain(4000.0, 3500.0)
@@ -657,9 +657,6 @@ def test_white_balance_casts_grey_with_the_planckian_gains() -> None:
     # the locus runs from red to blue as the temperature rises
     assert planckian_rgb(2700.0)[0] > planckian_rgb(4000.0)[0] > planckian_rgb(6500.0)[0]
     assert planckian_rgb(2700.0)[2] < planckian_rgb(4000.0)[2] < planckian_rgb(6500.0)[2]
-
-
-ALBEDO_WALL = (0.84, 0.84, 0.82)  # the renderer's wall reflectance (linear)
 
 
 def test_auto_exposure_meters_the_median_to_its_target() -> None:
