@@ -358,6 +358,42 @@ def table_lines(rows: Sequence[dict[str, Any]]) -> list[str]:
     return lines
 
 
+def summary_lines(rows: Sequence[dict[str, Any]]) -> list[str]:
+    """Compact markdown table (the README's): worst camera of each method, the default's median,
+    calibrated cameras, verdicts and their truth, and time, one line per row."""
+    lines = [
+        "| row | paper worst deg / mm | rigid + scale worst | default worst | default median | calibrated | "
+        "ok/weak/failed | bad called ok | precision / recall | time / decode |",
+        "| --- " * 10 + "|",
+    ]
+
+    def worst(summary: Mapping[str, Any]) -> str:
+        return f"{summary['max_rotation_deg']:.3f} / {summary['max_translation_mm']:.2f}"
+
+    for row in rows:
+        methods, verdicts = row["methods"], row["default_verdicts"]
+        default, counts = methods["default"], verdicts["verdicts"]
+        ratio = row["time"].get("ratio")
+        lines.append(
+            f"| {row['row']}{'' if len(rows) == len({r['row'] for r in rows}) else ' s' + str(row['seed'])} | "
+            f"{worst(methods['paper'])} | {worst(methods['global rigid+scale'])} | **{worst(default)}** | "
+            f"{default['median_rotation_deg']:.3f} / {default['median_translation_mm']:.2f} | "
+            f"{default['cameras']}/{default['of']} | {counts['ok']}/{counts['weak']}/{counts['failed']} | "
+            f"{len(verdicts['bad_called_ok'])} of {verdicts['truly_bad']} | "
+            f"{_fmt(verdicts['precision'], 2)} / {_fmt(verdicts['recall'], 2)} | "
+            + ("-" if ratio is None else f"{ratio:.1f}x") + " |"
+        )
+    return lines
+
+
+def _machines(rows: Sequence[dict[str, Any]]) -> str:
+    """The machines the rows ran on, with the range of load they saw (the figure after "load")."""
+    platforms = sorted({r["machine"].rsplit(", load", 1)[0] for r in rows})
+    loads = [float(r["machine"].rsplit("load ", 1)[1]) for r in rows if "load " in r["machine"]]
+    span = f", load {min(loads):.1f}-{max(loads):.1f}" if loads else ""
+    return "; ".join(platforms) + span
+
+
 def write_table() -> Path:
     """bench/results/robustness.md from every row measured so far, full size first."""
     lines = [
@@ -376,8 +412,8 @@ def write_table() -> Path:
                         ("quick", "Quick-sized developer variant (424 x 240, 6 heights x 2 captures, 1 frame)")):
         rows = _stored(size)
         if rows:
-            machines = sorted({r["machine"] for r in rows})
-            lines += [f"## {title}", "", *table_lines(rows), "", "Measured on: " + "; ".join(machines), ""]
+            lines += [f"## {title}", "", *summary_lines(rows), "", "Every method:", "", *table_lines(rows), "",
+                      "Measured on: " + _machines(rows), ""]
     path = RESULTS / "robustness.md"
     path.write_text("\n".join(lines), encoding="utf-8")
     return path
