@@ -72,10 +72,11 @@ from calibration.result import (
     CalibrationResult,
     CubePose,
     OutlierObservation,
+    RejectedPlane,
     SharedPlane,
     UncalibratedCamera,
 )
-from calibration.scene_planes import PLANE_POINTS_MIN, ScenePlane, fit_plane, group_planes, pixel_uv
+from calibration.scene_planes import PLANE_POINTS_MIN, fit_plane, pixel_uv, screen_planes
 from calibration.stopwatch import Stopwatch
 from calibration.transforms import apply_transform, make_transform
 from calibration.uncertainty import (
@@ -255,7 +256,8 @@ class Problem:
     directions the normal turns about. Per plane point (M,): ``plane_points`` (M, 3) metres in its
     camera's frame, ``plane_camera`` / ``plane_index`` (M,) its camera and plane, ``plane_weights``
     (M,) and ``plane_basis`` (M, K) the field's basis at its pixel. ``point_runs`` and
-    ``plane_runs``: the point rows' and plane point rows' :class:`Runs`.
+    ``plane_runs``: the point rows' and plane point rows' :class:`Runs`. ``rejected_planes``: the
+    observations' planes left out by ``calibration.scene_planes.screen_planes``.
     """
 
     serials: tuple[str, ...]
@@ -287,6 +289,7 @@ class Problem:
     plane_basis: np.ndarray
     point_runs: Runs
     plane_runs: Runs
+    rejected_planes: tuple[RejectedPlane, ...] = ()
 
     @property
     def point_camera(self) -> np.ndarray:
@@ -779,6 +782,7 @@ class _PlaneRows:
     index: np.ndarray
     weights: np.ndarray
     basis: np.ndarray
+    rejected: tuple[RejectedPlane, ...]
 
 
 def _plane_rows(
@@ -790,8 +794,9 @@ def _plane_rows(
     intrinsics: Mapping[str, Intrinsics],
     rng: np.random.Generator,
 ) -> _PlaneRows:
-    """Group the observations' scene planes across cameras (starting poses and corrections) and
-    gather each camera's points of each shared plane; the plane starts as the fit to all of them.
+    """Group the observations' scene planes across cameras (starting poses and corrections), keep
+    those that pass the flatness and consistency checks (``calibration.scene_planes.screen_planes``)
+    and gather each camera's points of each shared plane; the plane starts as the fit to all of them.
 
     Only cameras whose field is ``free`` (C,) take part: the planes are there to pin the field
     where the cube never was; a rigid camera's planes would carry its unmodelled field (a
@@ -799,13 +804,10 @@ def _plane_rows(
     """
     terms = len(field_terms(params.field_order))
     with_field = {serial for serial, is_free in zip(serials, free, strict=True) if is_free}
-    own: dict[str, list[ScenePlane]] = {}
-    if params.scene_planes:
-        for observation in used:
-            if observation.serial in with_field:
-                own.setdefault(observation.serial, []).extend(observation.scene_planes)
-    poses = {serial: cameras[serial].T_reference_from_camera for serial in own}
-    groups = group_planes(own, poses, {serial: cameras[serial].correction.scale for serial in own})
+    planar = [o for o in used if o.serial in with_field and o.scene_planes] if params.scene_planes else []
+    poses = {o.serial: cameras[o.serial].T_reference_from_camera for o in planar}
+    screening = screen_planes(planar, poses, {serial: cameras[serial].correction.scale for serial in poses})
+    groups = screening.groups
     camera_index = {serial: i for i, serial in enumerate(serials)}
     members, normals, offsets, tangents = [], [], [], []
     points, camera, index, weights, basis = [], [], [], [], []
@@ -846,6 +848,7 @@ def _plane_rows(
         index=np.concatenate(index).astype(np.int64) if index else np.empty(0, dtype=np.int64),
         weights=np.concatenate(weights) if weights else np.empty(0),
         basis=np.concatenate(basis) if basis else np.empty((0, terms)),
+        rejected=screening.rejected,
     )
 
 
@@ -949,6 +952,7 @@ def build_problem(
         plane_basis=planes.basis,
         point_runs=find_runs(obs_camera[owner], obs_position[owner]),
         plane_runs=find_runs(planes.camera, planes.index),
+        rejected_planes=planes.rejected,
     )
 
 
@@ -1487,6 +1491,7 @@ def assemble_result(
             CubePose(position, pose, members.get(position, ())) for position, pose in solution.cube_poses.items()
         ),
         scene_planes=solution.shared_planes(),
+        rejected_planes=solution.problem.rejected_planes,
     )
 
 

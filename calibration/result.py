@@ -147,6 +147,23 @@ class SharedPlane:
 
 
 @dataclass(frozen=True, slots=True, eq=False)
+class RejectedPlane:
+    """A large plane outside the cube that the global solve left out, with the reason.
+
+    ``normal`` (3,) unit and ``offset_m`` in the reference frame as the starting poses place it
+    (``normal . p = offset_m``); ``serials`` the cameras and ``observations`` how many of their
+    views of it were left out; ``reason`` says what showed it is not a plane to trust (not flat,
+    moved between captures, cameras disagree), see ``calibration.scene_planes``.
+    """
+
+    normal: np.ndarray
+    offset_m: float
+    serials: tuple[str, ...]
+    observations: int
+    reason: str
+
+
+@dataclass(frozen=True, slots=True, eq=False)
 class CalibrationResult:
     """A whole booth's calibration by one method (``"paper"`` for the graph method).
 
@@ -158,7 +175,8 @@ class CalibrationResult:
     (every valid observation of a calibrated camera, outliers included) and ``cube_poses`` (inliers
     only) give consistent cube poses for a later refinement. ``positions`` are all
     positions with at least one observation; ``edge_m`` the cube edge used. ``scene_planes``: the
-    floor and walls the global solve used as shared planes (empty for the paper's method).
+    floor and walls the global solve used as shared planes (empty for the paper's method);
+    ``rejected_planes`` those it left out because they failed the flatness or consistency checks.
     """
 
     method: str
@@ -175,6 +193,7 @@ class CalibrationResult:
     positions: tuple[str, ...]
     edge_m: float
     scene_planes: tuple[SharedPlane, ...] = ()
+    rejected_planes: tuple[RejectedPlane, ...] = ()
 
     @property
     def transforms(self) -> dict[str, np.ndarray]:

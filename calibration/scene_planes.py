@@ -11,19 +11,44 @@ which constrains the field across the whole image and the depth scale.
 
 Planes follow the Hesse form ``normal . p = offset_m`` with the unit normal pointing to the side
 the camera is on, so ``-offset_m`` is the camera's distance to the plane in its own frame.
+
+Not every large flat-looking surface is a plane to pin a depth field to: a curtain has folds, a
+wall may be two panels with a seam, a door may stand ajar or move between captures, an open side
+shows whatever is behind it. :func:`screen_planes` keeps only what behaves like a flat, fixed
+surface, judged against the sensor's own physics rather than tuned thresholds:
+
+- Flatness, per view. Stereo depth noise grows as ``z^2`` (a disparity error of fixed size), so a
+  point's distance to a plane it lies on scatters by ``a z |n . p|`` (the depth error projected on
+  the normal). The camera's coefficient ``a`` is measured on the cube's faces, flat by
+  construction, in the same observations (:func:`stereo_noise`). A plane whose points scatter
+  more than ``max_noise_ratio`` times that is not flat. Noise is independent from point to point,
+  so the product of a point's residual with its image neighbours' mean has zero expectation for a
+  flat surface; its mean estimates the variance of what is *structured* (folds, a seam, a bow).
+  The sensor's own depth error is structured too (D4xx non-flatness, about 0.1 % of depth RMS),
+  so a plane fails only when the structure is significantly above ``max_structure`` of its depth.
+- Consistency. One camera's views of one plane at different cube positions share the camera's
+  pose: they must agree within their fit's noise and the structure allowed (a moved curtain or
+  door does not). Different cameras' views, placed with the starting poses, must agree within
+  what those poses' errors allow (``start_rotation_deg``, ``start_translation_m``), else the plane
+  (or the one camera that disagrees, when at least two others agree) is left out.
+
+What fails is reported (:class:`calibration.result.RejectedPlane`) with the reason.
 """
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
 
 import cv2
 import numpy as np
 import open3d as o3d
+from scipy.spatial import cKDTree
 
 from calibration.camera_model import Intrinsics, depth_image_to_points
 from calibration.errors import CalibrationError
+from calibration.observation import CubeObservation
+from calibration.result import RejectedPlane
 from calibration.transforms import apply_transform
 
 PLANE_POINTS_MIN = 3  # a plane through fewer points is undefined
@@ -40,6 +65,8 @@ MAX_REFIT_ROUNDS = 10
 GROUP_MAX_ANGLE_DEG = 10.0
 GROUP_MAX_OFFSET_M = 0.15
 MIN_PLANE_CAMERAS = 2  # a plane one camera sees ties it to no other camera
+M_TO_MM = 1000.0
+NOISE_FACE_MIN_POINTS = 10  # a face with fewer points says nothing about the noise
 
 
 @dataclass(frozen=True, slots=True)
@@ -286,3 +313,339 @@ def group_planes(
     for label, (serial, plane) in zip(labels, entries, strict=True):
         groups[label].setdefault(serial, []).append(plane)
     return [group for group in groups if len(group) >= min_cameras]
+
+
+
+# --------------------------------------------------------------------------------------------
+# Which planes to trust (see the module docstring)
+
+
+@dataclass(frozen=True, slots=True)
+class PlaneCheckParams:
+    """What a scene plane must show to be used in the solve; see the module docstring.
+
+    ``max_noise_ratio``: its points' RMS distance to it over the stereo noise the cube's faces show
+    at their depth; ``max_structure``: the spatially coherent part of that distance (folds, seams,
+    bows) relative to depth, which must not be significantly (``significance`` standard errors)
+    above it; ``neighbours``: image neighbours per point in the structure estimate.
+    ``start_rotation_deg`` / ``start_translation_m``: how far the starting poses that place the
+    cameras' views of one plane together may be off.
+    """
+
+    # Walls are further and less textured for the projector than the cube: their disparity noise
+    # may be up to twice the cube's at the same depth; beyond 2.5x a surface is rough or not one.
+    max_noise_ratio: float = 2.5
+    # Three times D4xx non-flatness (0.1 % of depth RMS, DESIGN.md section 6): what a sensor error
+    # (tilt, ripple, fixed pattern, disparity offset) can leave on a flat wall, and more than a flat
+    # wall ever showed here (0.03-0.1 %); a curtain's folds are centimetres (0.5-2 % at 2 m).
+    max_structure: float = 0.003
+    neighbours: int = 8
+    significance: float = 3.0
+    # The rigid + scale solution that places the planes is 0.2-0.35 deg / 5-17 mm off on the virtual
+    # booth's sets (README), the paper's graph solution up to 0.35 deg / 17 mm: bounds with margin.
+    start_rotation_deg: float = 0.5
+    start_translation_m: float = 0.02
+
+    def __post_init__(self) -> None:
+        for name in ("max_noise_ratio", "max_structure", "significance", "start_rotation_deg", "start_translation_m"):
+            value = getattr(self, name)
+            if not np.isfinite(value) or value <= 0:
+                raise CalibrationError(f"PlaneCheckParams.{name} must be finite and > 0, got {value}")
+        if self.neighbours < 1:
+            raise CalibrationError(f"PlaneCheckParams.neighbours must be >= 1, got {self.neighbours}")
+
+
+@dataclass(frozen=True, slots=True)
+class PlaneFlatness:
+    """How flat one view of a plane is: ``depth_m`` its points' median depth; ``noise_ratio`` their
+    RMS distance to it over the stereo noise expected there; ``structure`` / ``structure_sigma``
+    the RMS of the spatially coherent part of that distance relative to depth, and the standard
+    error of its square (relative depth squared)."""
+
+    depth_m: float
+    noise_ratio: float
+    structure: float
+    structure_sigma: float
+
+
+def stereo_noise(observations: Iterable[CubeObservation]) -> dict[str, float]:
+    """Per camera, ``a`` (1/m) in the stereo noise ``a z |n . p|`` of a point's distance to a plane
+    ``n . p = d`` it lies on (depth noise ``a z^2`` projected on the normal), measured on its cube
+    faces: the median over its observations of their points' RMS distance to their own face
+    plane, normalised by ``z |n . p|``."""
+    per_view: dict[str, list[float]] = {}
+    for observation in observations:
+        residual_sq = expected_sq = 0.0
+        for face in observation.faces:
+            points = face.points
+            if len(points) < NOISE_FACE_MIN_POINTS:
+                continue
+            residual_sq += float(np.sum(((points - face.centroid) @ face.normal) ** 2))
+            expected_sq += float(np.sum((points[:, 2] * np.abs(points @ face.normal)) ** 2))
+        if expected_sq > 0:
+            per_view.setdefault(observation.serial, []).append(np.sqrt(residual_sq / expected_sq))
+    return {serial: float(np.median(values)) for serial, values in per_view.items()}
+
+
+def plane_flatness(plane: ScenePlane, noise_coefficient: float, neighbours: int = 8) -> PlaneFlatness:
+    """The flatness of one camera's view of a plane (see :class:`PlaneFlatness`), its points refitted;
+    ``noise_coefficient`` is the camera's ``a`` from :func:`stereo_noise` (1/m)."""
+    points = np.asarray(plane.points, dtype=np.float64)
+    normal, offset, _ = fit_plane(points, np.zeros(3))
+    residuals = points @ normal - offset
+    depth = float(np.median(points[:, 2]))
+    expected = noise_coefficient * points[:, 2] * abs(offset)
+    noise_ratio = float(np.sqrt(np.mean((residuals / np.maximum(expected, np.finfo(float).tiny)) ** 2)))
+    k = min(neighbours, len(points) - 1)
+    if k < 1:
+        return PlaneFlatness(depth, noise_ratio, 0.0, np.inf)
+    _, index = cKDTree(plane.pixels).query(plane.pixels, k=k + 1)
+    # Each point's residual times its neighbours' mean: zero on average for independent noise, the
+    # variance of the coherent part otherwise. Neighbourhoods overlap, which about doubles the variance.
+    products = residuals * residuals[index[:, 1:]].mean(axis=1)
+    coherent = float(products.mean())
+    sigma = float(products.std() * np.sqrt(2.0 / len(products)))
+    return PlaneFlatness(depth, noise_ratio, np.sqrt(max(coherent, 0.0)) / depth, sigma / depth**2)
+
+
+def flatness_reason(flatness: PlaneFlatness, params: PlaneCheckParams) -> str | None:
+    """Why a view of a plane is not flat enough to trust, or None."""
+    if flatness.noise_ratio > params.max_noise_ratio:
+        return (f"not flat: its points scatter {flatness.noise_ratio:.1f}x the stereo noise expected at "
+                f"{flatness.depth_m:.1f} m (at most {params.max_noise_ratio:g}x)")
+    excess = flatness.structure**2 - params.significance * flatness.structure_sigma
+    if excess > params.max_structure**2:
+        return (f"not flat: folds or steps of {flatness.structure * flatness.depth_m * M_TO_MM:.0f} mm RMS "
+                f"({flatness.structure * 100:.2f} % of its {flatness.depth_m:.1f} m depth; a flat surface seen "
+                f"through the sensor's own error shows under {params.max_structure * 100:.1f} %)")
+    return None
+
+
+@dataclass(frozen=True, slots=True)
+class PlaneScreening:
+    """The outcome of :func:`screen_planes`: ``groups`` of views to use, heaviest first, each as
+    serial -> that camera's views of one physical plane; ``rejected`` what was left out and why."""
+
+    groups: list[dict[str, list[ScenePlane]]]
+    rejected: tuple[RejectedPlane, ...]
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class _View:
+    """One camera's view of a plane (or several merged), placed in the reference frame with the
+    starting pose and scale: ``camera_m`` the camera's centre, ``spread_m`` the RMS distance of the
+    points from their centroid, ``angle_sigma_rad`` / ``offset_sigma_m`` the fit's standard errors."""
+
+    serial: str
+    planes: tuple[ScenePlane, ...]
+    normal: np.ndarray
+    centroid: np.ndarray
+    camera_m: np.ndarray
+    depth_m: float
+    spread_m: float
+    angle_sigma_rad: float
+    offset_sigma_m: float
+
+    @property
+    def weight(self) -> int:
+        return sum(plane.inliers for plane in self.planes)
+
+    @property
+    def offset_m(self) -> float:
+        return float(self.normal @ self.centroid)
+
+
+def _place(serial: str, plane: ScenePlane, pose: np.ndarray, scale: float) -> _View:
+    points = apply_transform(pose, plane.points * scale)
+    normal, _ = plane_in_frame(plane.normal, plane.offset_m * scale, pose)
+    centroid = points.mean(axis=0)
+    spread = max(float(np.sqrt(np.mean(np.sum((points - centroid) ** 2, axis=1)))), np.finfo(float).tiny)
+    offset_sigma = plane.rms_m * scale / np.sqrt(max(plane.inliers, 1))
+    depth = float(np.median(plane.points[:, 2])) * scale
+    return _View(serial, (plane,), normal, centroid, pose[:3, 3], depth, spread, offset_sigma / spread, offset_sigma)
+
+
+def _merged(views: Sequence[_View]) -> _View:
+    """Views as one estimate of the plane, weighted by their inliers."""
+    if len(views) == 1:
+        return views[0]
+    weights = np.array([view.weight for view in views], dtype=np.float64)
+    weights /= weights.sum()
+    normal = weights @ np.array([view.normal for view in views])
+    normal /= np.linalg.norm(normal)
+    count = np.sqrt(len(views))
+    return _View(
+        views[0].serial,
+        tuple(plane for view in views for plane in view.planes),
+        normal,
+        weights @ np.array([view.centroid for view in views]),
+        weights @ np.array([view.camera_m for view in views]),
+        float(weights @ [view.depth_m for view in views]),
+        float(weights @ [view.spread_m for view in views]),
+        float(weights @ [view.angle_sigma_rad for view in views]) / count,
+        float(weights @ [view.offset_sigma_m for view in views]) / count,
+    )
+
+
+def _deviation(view: _View, other: _View) -> tuple[float, float]:
+    """Angle (rad) between two estimates of a plane, and the distance (m) of the first's centroid
+    from the second (planes that tilt apart differ by place)."""
+    angle = float(np.arccos(np.clip(view.normal @ other.normal, -1.0, 1.0)))
+    return angle, float(abs(other.normal @ (view.centroid - other.centroid)))
+
+
+Tolerance = Callable[[_View, _View], tuple[float, float]]
+
+
+def _disagreeing(members: list[_View], tolerance: Tolerance) -> tuple[list[_View], list[tuple[_View, float, float]]]:
+    """Estimates of one plane that agree, and those that do not with the angle (rad) and distance
+    (m) by which they miss the rest. Each is compared with the others merged, against
+    ``tolerance(member, others)`` (allowed angle, distance); the worst is dropped while beyond it.
+    Of two that disagree, neither can be trusted."""
+    kept, dropped = list(members), []
+    while len(kept) >= 2:
+        misses = []
+        for k, member in enumerate(kept):
+            others = _merged([other for j, other in enumerate(kept) if j != k])
+            angle, distance = _deviation(member, others)
+            allowed_angle, allowed_distance = tolerance(member, others)
+            misses.append((max(angle / allowed_angle, distance / allowed_distance), angle, distance))
+        worst = int(np.argmax([ratio for ratio, _, _ in misses]))
+        if misses[worst][0] <= 1:
+            break
+        if len(kept) == 2:
+            dropped += [(member, angle, distance) for member, (_, angle, distance) in zip(kept, misses, strict=True)]
+            return [], dropped
+        dropped.append((kept.pop(worst), misses[worst][1], misses[worst][2]))
+    return kept, dropped
+
+
+def _consistent(views: Sequence[_View], params: PlaneCheckParams) -> tuple[list[_View], list[tuple[_View, str]]]:
+    """A physical plane's views that agree, within each camera, then across cameras; the others
+    with the reason."""
+    failed: list[tuple[_View, str]] = []
+    k, structure = params.significance, params.max_structure
+
+    def same_camera(view: _View, others: _View) -> tuple[float, float]:
+        # No pose error between one camera's views: only the fits' noise, and the sensor's own
+        # structure seen over the different parts of the wall the cube leaves in view.
+        return (structure * view.depth_m / view.spread_m + k * np.hypot(view.angle_sigma_rad, others.angle_sigma_rad),
+                structure * view.depth_m + k * np.hypot(view.offset_sigma_m, others.offset_sigma_m))
+
+    cameras = []
+    for serial in sorted({view.serial for view in views}):
+        kept, dropped = _disagreeing([view for view in views if view.serial == serial], same_camera)
+        failed += [
+            (view, f"moved between captures: camera {serial}'s views of it differ by {np.degrees(angle):.2f} deg / "
+                   f"{distance * M_TO_MM:.0f} mm")
+            for view, angle, distance in dropped
+        ]
+        if kept:
+            cameras.append(_merged(kept))
+    rotation = np.radians(params.start_rotation_deg)
+
+    def across_cameras(view: _View, others: _View) -> tuple[float, float]:
+        share = np.sqrt(1 + 1 / max(len(cameras) - 1, 1))  # the others' mean pose errs too
+        lever = float(np.linalg.norm(view.centroid - view.camera_m))
+        return (share * rotation + structure * view.depth_m / view.spread_m,
+                share * (params.start_translation_m + rotation * lever) + structure * view.depth_m)
+
+    kept, dropped = _disagreeing(cameras, across_cameras)
+    for camera, angle, distance in dropped:
+        reason = (f"cameras disagree: camera {camera.serial}'s view of it is {np.degrees(angle):.2f} deg / "
+                  f"{distance * M_TO_MM:.0f} mm off the others', more than the starting poses allow "
+                  f"({params.start_rotation_deg:g} deg / {params.start_translation_m * M_TO_MM:.0f} mm)")
+        failed.append((camera, reason))
+    return kept, failed
+
+
+def _associate(views: Sequence[_View], max_angle_deg: float, max_offset_m: float) -> list[list[_View]]:
+    """Views grouped into physical planes (:func:`associate_planes`), heaviest group first."""
+    if not views:
+        return []
+    labels = associate_planes(
+        np.array([view.normal for view in views]),
+        np.array([view.offset_m for view in views]),
+        np.array([view.weight for view in views]),
+        max_angle_deg,
+        max_offset_m,
+    )
+    return [[view for view, label in zip(views, labels, strict=True) if label == k] for k in range(labels.max() + 1)]
+
+
+def _reports(
+    failed: Sequence[tuple[_View, str]], max_angle_deg: float, max_offset_m: float
+) -> tuple[RejectedPlane, ...]:
+    """Failed views aggregated per physical plane and kind of reason (the reason's text up to its
+    colon); each report gives the reason of its heaviest view."""
+    reports = []
+    for kind in sorted({reason.split(":")[0] for _, reason in failed}):
+        mine = [(view, reason) for view, reason in failed if reason.split(":")[0] == kind]
+        reasons = {id(view): reason for view, reason in mine}
+        for members in _associate([view for view, _ in mine], max_angle_deg, max_offset_m):
+            merged = _merged(members)
+            heaviest = max(members, key=lambda view: view.weight)
+            serials = tuple(sorted({view.serial for view in members}))
+            count = sum(len(view.planes) for view in members)
+            reports.append(RejectedPlane(merged.normal, merged.offset_m, serials, count, reasons[id(heaviest)]))
+    return tuple(sorted(reports, key=lambda report: -report.observations))
+
+
+def _parallel_pairs(planes: Sequence[ScenePlane], max_angle_deg: float, max_offset_m: float) -> dict[int, str]:
+    """Planes of one view that would be one physical plane (parallel and near, as grouping judges)
+    with the reason: where one plane is expected the camera sees two surfaces, a curtain's crests
+    and troughs, a recess or a second panel. Index -> reason."""
+    cos_limit = np.cos(np.radians(max_angle_deg))
+    reasons = {}
+    for i, first in enumerate(planes):
+        for j in range(i + 1, len(planes)):
+            second = planes[j]
+            gap = abs(first.offset_m - second.offset_m)
+            if first.normal @ second.normal >= cos_limit and gap <= max_offset_m:
+                reason = (f"not flat: two parallel surfaces {gap * M_TO_MM:.0f} mm apart in one view "
+                          "(folds, a recess, a step or a second panel)")
+                reasons[i] = reasons[j] = reason
+    return reasons
+
+
+def screen_planes(
+    observations: Iterable[CubeObservation],
+    poses: Mapping[str, np.ndarray],
+    scales: Mapping[str, float],
+    params: PlaneCheckParams = PlaneCheckParams(),  # frozen, so one shared default is safe
+    min_cameras: int = MIN_PLANE_CAMERAS,
+    max_angle_deg: float = GROUP_MAX_ANGLE_DEG,
+    max_offset_m: float = GROUP_MAX_OFFSET_M,
+) -> PlaneScreening:
+    """The observations' scene planes that pass the flatness and consistency checks (module
+    docstring), grouped into physical planes in the reference frame like :func:`group_planes`,
+    and those that failed, aggregated per physical plane and reason.
+
+    ``poses``: serial -> ``T_reference_from_camera`` (4, 4) starting pose (cameras without one
+    are left out); ``scales``: serial -> depth scale (default 1). Groups seen by fewer than
+    ``min_cameras`` cameras are dropped without a report: they tie no camera to another.
+    """
+    observations = [o for o in observations if o.serial in poses and o.scene_planes]
+    noise = stereo_noise(observations)
+    failed: list[tuple[_View, str]] = []
+    passed: list[_View] = []
+    for observation in observations:
+        serial = observation.serial
+        doubled = _parallel_pairs(observation.scene_planes, max_angle_deg, max_offset_m)
+        for index, plane in enumerate(observation.scene_planes):
+            view = _place(serial, plane, poses[serial], scales.get(serial, 1.0))
+            reason = doubled.get(index) or flatness_reason(
+                plane_flatness(plane, noise.get(serial, np.inf), params.neighbours), params
+            )
+            if reason is None:
+                passed.append(view)
+            else:
+                failed.append((view, reason))
+    groups = []
+    for members in _associate(passed, max_angle_deg, max_offset_m):
+        kept, dropped = _consistent(members, params)
+        failed += dropped
+        by_camera = {camera.serial: list(camera.planes) for camera in kept}
+        if len(by_camera) >= min_cameras:
+            groups.append(by_camera)
+    return PlaneScreening(groups, _reports(failed, max_angle_deg, max_offset_m))
