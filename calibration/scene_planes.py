@@ -335,12 +335,12 @@ class PlaneCheckParams:
     # Walls are further and less textured for the projector than the cube: their disparity noise
     # may be up to twice the cube's at the same depth; beyond 2.5x a surface is rough or not one.
     max_noise_ratio: float = 2.5
-    # Three times D4xx non-flatness (0.1 % of depth RMS, DESIGN.md section 6): what a sensor error
-    # (tilt, ripple, fixed pattern, disparity offset) can leave on a flat wall, and more than a flat
-    # wall ever showed here (0.03-0.1 %); a curtain's folds are centimetres (0.5-2 % at 2 m).
-    max_structure: float = 0.003
+    # 2.5x D4xx non-flatness (0.1 % of depth RMS, DESIGN.md section 6). A sensor error of RMS e
+    # (tilt, ripple, bowl, fixed pattern, disparity offset) leaves up to about e of structure on a
+    # flat wall (0.18 % at e = 0.15 %); a wall bulging 3 cm at 2 m shows 0.33 %, a curtain more.
+    max_structure: float = 0.0025
     neighbours: int = 8
-    significance: float = 3.0
+    significance: float = 2.0  # a flat wall exactly at the limit fails about 1 time in 40
     # The rigid + scale solution that places the planes is 0.2-0.35 deg / 5-17 mm off on the virtual
     # booth's sets (README), the paper's graph solution up to 0.35 deg / 17 mm: bounds with margin.
     start_rotation_deg: float = 0.5
