@@ -496,7 +496,7 @@ def test_the_solve_leaves_a_curtain_out_and_says_so() -> None:
     assert result.rejected_planes and all(r.reason.startswith("not flat") for r in result.rejected_planes)
     assert "folds or steps" in result.rejected_planes[0].reason
     reported = {serial for r in result.rejected_planes for serial in r.serials}
-    seen = {serial for serial in curtained if any(_is_curtain(p, booth.world_from_camera[serial]) for p in with_curtain[serial])}
+    seen = {s for s in curtained if any(_is_curtain(plane, booth.world_from_camera[s]) for plane in with_curtain[s])}
     assert reported == seen
     normals, _ = room_planes_world()
     reference_from_world = invert_transform(booth.world_from_camera[booth.reference])
