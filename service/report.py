@@ -130,18 +130,28 @@ def _baseline(run: CalibrationRun, truth: GroundTruth | None) -> list[str]:
 
 
 def _scene_planes(run: CalibrationRun) -> list[str]:
-    """The floor and walls the global solve tied the cameras' depth to."""
-    planes = run.result.scene_planes
-    if not planes:
+    """The floor and walls the global solve tied the cameras' depth to, and those it left out."""
+    planes, rejected = run.result.scene_planes, run.result.rejected_planes
+    if not planes and not rejected:
         return []
     lines = ["## Scene planes (floor, walls) in the global solve", "",
              "Large planes outside the cube, each seen by several cameras, solved as one plane together with the "
-             "cameras' depth fields; RMS is the cameras' points' distance to it.", "",
-             "| plane | normal (reference frame) | offset mm | cameras | points | RMS mm |",
-             "| --- | --- | --- | --- | --- | --- |"]
-    lines += [f"| {k} | {' '.join(f'{c:+.3f}' for c in plane.normal)} | {plane.offset_m * M_TO_MM:.1f} | "
-              f"{len(plane.serials)}: {', '.join(plane.serials)} | {plane.points} | {plane.rms_mm:.2f} |"
-              for k, plane in enumerate(planes, start=1)]
+             "cameras' depth fields; RMS is the cameras' points' distance to it.", ""]
+    if planes:
+        lines += ["| plane | normal (reference frame) | offset mm | cameras | points | RMS mm |",
+                  "| --- | --- | --- | --- | --- | --- |"]
+        lines += [f"| {k} | {' '.join(f'{c:+.3f}' for c in plane.normal)} | {plane.offset_m * M_TO_MM:.1f} | "
+                  f"{len(plane.serials)}: {', '.join(plane.serials)} | {plane.points} | {plane.rms_mm:.2f} |"
+                  for k, plane in enumerate(planes, start=1)]
+    else:
+        lines.append("None was used.")
+    if rejected:
+        lines += ["", "Left out: not flat (a curtain, a seam, a bulge), moved between captures, or cameras that "
+                  "disagree about it. Normal and offset as the starting poses place it.", "",
+                  "| normal (reference frame) | offset mm | cameras | views | reason |",
+                  "| --- | --- | --- | --- | --- |"]
+        lines += [f"| {' '.join(f'{c:+.3f}' for c in plane.normal)} | {plane.offset_m * M_TO_MM:.1f} | "
+                  f"{', '.join(plane.serials)} | {plane.observations} | {plane.reason} |" for plane in rejected]
     return [*lines, ""]
 
 

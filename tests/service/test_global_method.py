@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from calibration.metrics import ground_truth_errors
+from calibration.result import RejectedPlane
 from calibration.uncertainty import UNCHECKED, VERDICTS
 from cameras.recording_set import load_ground_truth
 from cameras.synth import synthesize
@@ -93,6 +95,17 @@ def test_report_shows_scale_field_uncertainty_verdict_and_heldout(
         "| holdout |",
     ):
         assert text in report, text
+
+
+def test_report_lists_the_scene_planes_left_out(run: CalibrationRun, tmp_path: Path) -> None:
+    assert run.result.scene_planes and not run.result.rejected_planes  # the quick booth's walls are flat
+    reason = "not flat: its points scatter 3.1x the stereo noise expected at 1.9 m (at most 2.5x)"
+    curtain = RejectedPlane(np.array([0.0, 1.0, 0.0]), -0.85, ("213622070102", "213622070103"), 16, reason)
+    curtained = replace(run, result=replace(run.result, rejected_planes=(curtain,)))
+    report = write_report(curtained, tmp_path / "report").read_text()
+    section = report.split("## Scene planes (floor, walls) in the global solve")[1].split("\n## ")[0]
+    assert "| +0.000 +1.000 +0.000 | -850.0 | 213622070102, 213622070103 | 16 | " + reason + " |" in section
+    assert section.count("\n| ") == 2 + len(run.result.scene_planes) + 2 + 1  # two tables: headers, rows
 
 
 def test_cli_switches_method_and_depth_self_calibration(quick_set: Path, tmp_path: Path) -> None:
