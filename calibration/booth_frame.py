@@ -29,7 +29,7 @@ from calibration.depth_model import DepthCorrection
 from calibration.errors import CalibrationError
 from calibration.metrics import M_TO_MM
 from calibration.observation import CubeObservation
-from calibration.scene_planes import ScenePlane, fit_plane, group_planes, pixel_uv
+from calibration.scene_planes import ScenePlane, fit_plane, pixel_uv, screen_planes
 from calibration.transforms import apply_transform, check_transform, invert_transform, make_transform
 
 DESCRIPTION = (
@@ -119,14 +119,11 @@ def booth_frame(
     """
     rng = rng or np.random.default_rng(0)
     up = _up_hint(transforms, rows)
-    planes: dict[str, list[ScenePlane]] = {}
-    for observation in observations:
-        if observation.serial in transforms:
-            planes.setdefault(observation.serial, []).extend(observation.scene_planes)
     scales = {serial: correction.scale for serial, correction in corrections.items()}
     centroid = np.mean([pose[:3, 3] for pose in transforms.values()], axis=0)
     candidates = []
-    for group in group_planes(planes, transforms, scales):
+    # Only what passes the flatness and consistency checks: a floor with a step or a mat is no datum.
+    for group in screen_planes(observations, transforms, scales).groups:
         points = {
             serial: apply_transform(
                 transforms[serial],
