@@ -100,7 +100,7 @@ def observe_cube_with_diagnostics(
         depth_raw = median_depth(frames, params.cloud.median_min_valid_fraction)
         frame = dataclasses.replace(_color_frame(frames), depth_raw=depth_raw)
         watch.lap("median")
-        mask = segment_cube(frame, params.segmentation)
+        mask = segment_cube(frame, params.segmentation, edge_m)
         watch.lap("segment")
         if not mask.found:
             return reject(str(mask.reason), mask=mask)

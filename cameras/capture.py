@@ -307,7 +307,7 @@ def summarise(recording: Recording, path: Path, level: SummaryLevel, params: Fea
         return base
     try:
         if level == SummaryLevel.SEGMENTATION:
-            mask = segment_cube(frames[len(frames) // 2], params.segmentation)
+            mask = segment_cube(frames[len(frames) // 2], params.segmentation, edge_m)
             return _with(base, cube_seen=mask.found, note=mask.reason or "")
         diagnostics = extract_and_keep(recording, path, params, edge_m, depth_scale_factor)
     except CalibrationError as error:

@@ -36,8 +36,9 @@ class Plate:
     color: tuple[int, int, int]
 
 
-NEAR = Plate((-0.15, 0.0, 0.8), (0.1, 0.1), GREEN)  # ~75 px wide
-FAR = Plate((0.25, 0.0, 1.2), (0.16, 0.16), GREEN)  # ~80 px wide: larger in the image, but further away
+# Plates the size of a cube face seen straight on, as far as the geometric check goes (0.4-1.5 faces).
+NEAR = Plate((-0.15, 0.0, 0.8), (0.1, 0.1), GREEN)  # ~75 px wide, 0.64 of a face (partly hidden cube)
+FAR = Plate((0.25, 0.0, 1.0), (0.145, 0.145), GREEN)  # ~87 px wide: larger in the image, but further away
 SPECK = Plate((0.3, -0.18, 0.6), (0.015, 0.015), GREEN)  # nearest of all, ~15 px wide: below min_blob_px
 BAR = Plate((-0.15, 0.0, 0.6), (0.3, 0.01), GREY)  # a grey rod in front of NEAR, cutting it in two
 
@@ -102,7 +103,7 @@ def test_picks_nearest_of_two_large_blobs_and_ignores_speck() -> None:
 
 
 def test_much_larger_blob_wins_over_nearer_one() -> None:
-    small_near = Plate((-0.15, 0.0, 0.8), (0.045, 0.045), GREEN)  # ~34 px wide: < half the far square's area
+    small_near = Plate((-0.15, 0.0, 0.9), (0.085, 0.085), GREEN)  # ~57 px wide: < half the far square's area
     squares = [small_near, FAR]
     result = segment_cube(make_frame(squares, np.random.default_rng(1)))
     assert np.all(truth(squares, 1)[result.mask])
