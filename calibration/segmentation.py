@@ -64,7 +64,22 @@ MAX_SPAN_DIAGONALS = 1.2  # nothing of a cube is further apart than its diagonal
 SPAN_QUANTILES = (0.01, 0.99)  # robust extents: a few flying pixels do not make an object larger
 BORDER_PX = 2  # a region this near the image border may be cut by it: its size is a lower bound
 EVIDENCE_POINTS = 2000
-ADAPT_MARGIN = 0.25  # the adapted colour grows the object within its bounding box grown by this of its size
+# White balance from the booth's own greys: the enclosure (walls, floor, ceiling) fills most of every
+# image and is neutral, so the median colour of the well-exposed pixels is the capture's cast. A
+# camera's auto white balance misjudges a light by up to ~100 mired (channel ratios within 1.6x);
+# casts within 4 % are left alone. On a pure power-law encoding a channel gain in the encoded image
+# is a channel gain of the linear one, so gains apply to the recorded values directly.
+MAX_CAST = 1.6
+NEGLIGIBLE_CAST = 0.04
+EXPOSED = (0.1 * CHANNEL_MAX, 0.95 * CHANNEL_MAX)  # neither dark nor clipped
+BALANCE_STRIDE = 4  # every 4th pixel of every 4th row is plenty for a median
+ADAPT_MARGIN = 0.25
+# A highlight is at least a quarter of the way from the cube's chromaticity to the light's, within a
+# third of that way to either side (noise, the sRGB curve bending the mix); a light closer than this
+# (r, g, b fractions) to the cube's colour leaves nothing to tell.
+HIGHLIGHT_MIN_MIX = 0.25
+HIGHLIGHT_MAX_ASIDE = 0.35
+MIN_CHROMATICITY_SPAN = 0.03  # the adapted colour grows the object within its bounding box grown by this of its size
 
 
 @dataclass(frozen=True, slots=True)
@@ -133,13 +148,18 @@ class SegmentationParams:
 class CubeColour:
     """The cube's colour in one capture and the thresholds adapted to it: ``hue`` its median and
     ``hue_tolerance`` the band's half-width (OpenCV units, the band may wrap through 0), floors of
-    saturation and value (0-255), and ``value_median`` its median brightness."""
+    saturation and value (0-255), ``value_median`` its median brightness, ``body_rgb`` its median
+    colour and ``light_rgb`` the median colour of the capture's greys (the light as recorded),
+    all after the ``white_balance`` gains (R, G, B) the capture's greys called for."""
 
     hue: float
     hue_tolerance: float
     saturation_min: float
     value_min: float
     value_median: float
+    body_rgb: tuple[float, float, float]
+    light_rgb: tuple[float, float, float]
+    white_balance: tuple[float, float, float] = (1.0, 1.0, 1.0)
 
 
 @dataclass(frozen=True, slots=True)
@@ -204,17 +224,47 @@ class _Hsv:
     saturation: np.ndarray
     value: np.ndarray
     chroma: np.ndarray
+    rgb: np.ndarray  # (h * w, 3), or (N, 3) for values looked up
 
     @classmethod
     def of(cls, color_rgb: np.ndarray) -> _Hsv:
-        hue, saturation, value = cv2.split(cv2.cvtColor(np.ascontiguousarray(color_rgb), cv2.COLOR_RGB2HSV))
+        color_rgb = np.ascontiguousarray(color_rgb)
+        hue, saturation, value = cv2.split(cv2.cvtColor(color_rgb, cv2.COLOR_RGB2HSV))
         # OpenCV's S is 255 (max - min) / max and V is max: their product gives the chroma back.
         chroma = (saturation.astype(np.uint16) * value + CHANNEL_MAX // 2) // CHANNEL_MAX
-        return cls(hue, saturation, value, chroma)
+        return cls(hue, saturation, value, chroma, color_rgb.reshape(-1, 3))
 
     def at(self, flat_index: np.ndarray) -> _Hsv:
         """The values (N,) at flat pixel indices (N,) of the image."""
-        return _Hsv(*(np.take(channel, flat_index) for channel in (self.hue, self.saturation, self.value, self.chroma)))
+        channels = (self.hue, self.saturation, self.value, self.chroma)
+        return _Hsv(*(np.take(channel, flat_index) for channel in channels), self.rgb[flat_index])
+
+
+def grey_colour(color_rgb: np.ndarray) -> np.ndarray:
+    """The median colour (3,) RGB of a colour image's (h, w, 3) uint8 well-exposed pixels: in a
+    booth, its neutral enclosure as recorded, i.e. the light's colour; mid-grey if none is exposed."""
+    sample = color_rgb[::BALANCE_STRIDE, ::BALANCE_STRIDE].reshape(-1, 3)
+    brightest = sample.max(axis=1)
+    exposed = sample[(brightest > EXPOSED[0]) & (brightest < EXPOSED[1])]
+    if not len(exposed):
+        return np.full(3, CHANNEL_MAX / 2)
+    return np.maximum(np.median(exposed, axis=0), 1.0)
+
+
+def white_balance_gains(color_rgb: np.ndarray) -> tuple[float, float, float]:
+    """Gains (R, G, B), green 1, that make :func:`grey_colour` of a colour image (h, w, 3) uint8
+    grey, within ``MAX_CAST``; (1, 1, 1) when the cast is negligible."""
+    grey = grey_colour(color_rgb)
+    gains = np.clip(grey[1] / grey, 1 / MAX_CAST, MAX_CAST)
+    if np.all(np.abs(gains - 1) < NEGLIGIBLE_CAST):
+        return (1.0, 1.0, 1.0)
+    return (float(gains[0]), 1.0, float(gains[2]))
+
+
+def _balanced(color_rgb: np.ndarray, gains: tuple[float, float, float]) -> np.ndarray:
+    if gains == (1.0, 1.0, 1.0):
+        return color_rgb
+    return cv2.transform(np.ascontiguousarray(color_rgb), np.diag(gains))  # saturates at 255
 
 
 def _hue_distance(hue: np.ndarray, centre: float) -> np.ndarray:
@@ -235,8 +285,9 @@ def _search_mask(hsv: _Hsv, params: SegmentationParams) -> np.ndarray:
 
 def color_mask(color_rgb: np.ndarray, params: SegmentationParams) -> np.ndarray:
     """Pixels (h, w) bool of a colour image (h, w, 3) uint8 RGB within the search thresholds
-    (hue band, saturation and value floors, and a chroma above colour noise)."""
-    return _search_mask(_Hsv.of(color_rgb), params)
+    (hue band, saturation and value floors, and a chroma above colour noise) as recorded or
+    white-balanced on its greys (:func:`white_balance_gains`)."""
+    return np.logical_or.reduce([look.search for look in _looks(color_rgb, params)])
 
 
 def _adapted_mask(hsv: _Hsv, colour: CubeColour) -> np.ndarray:
@@ -248,10 +299,25 @@ def _adapted_mask(hsv: _Hsv, colour: CubeColour) -> np.ndarray:
     )
 
 
-def _highlight_mask(hsv: _Hsv, colour: CubeColour) -> np.ndarray:
-    """Bright pixels that lost the cube's saturation: white light on it (or clipped)."""
-    return ((hsv.value >= colour.value_median) & (hsv.saturation < colour.saturation_min)) | (
-        hsv.value == CHANNEL_MAX)
+def _highlight_mask(values: _Hsv, colour: CubeColour) -> np.ndarray:
+    """Pixels (N,) that are the cube's colour plus the light's: a specular highlight (or clipped).
+
+    Dichromatic reflection: a shiny spot adds light of the illuminant's colour to the paint's, so
+    its chromaticity lies on the way from the cube's towards the light's (grey for a balanced
+    camera, warm or cool under a cast), and it is brighter than the cube's body."""
+    body = np.asarray(colour.body_rgb) / max(sum(colour.body_rgb), 1.0)
+    light = np.asarray(colour.light_rgb) / max(sum(colour.light_rgb), 1.0)
+    towards = light - body
+    span_sq = float(towards @ towards)
+    clipped = values.value == CHANNEL_MAX
+    if span_sq < MIN_CHROMATICITY_SPAN**2:
+        return clipped  # the light is the cube's colour: nothing tells a highlight apart
+    rgb = values.rgb.astype(np.float64)
+    offset = rgb / np.maximum(rgb.sum(axis=1, keepdims=True), 1.0) - body
+    along = offset @ towards / span_sq
+    aside_sq = np.sum((offset - along[:, None] * towards) ** 2, axis=1)
+    mixed = (along >= HIGHLIGHT_MIN_MIX) & (aside_sq <= (HIGHLIGHT_MAX_ASIDE**2) * span_sq)
+    return (mixed & (values.value >= colour.value_median)) | clipped
 
 
 FULL = (slice(None), slice(None))
@@ -515,17 +581,17 @@ def _morphology(mask: np.ndarray, operation: int, radius_px: int) -> np.ndarray:
     return cv2.morphologyEx(mask.astype(np.uint8), operation, kernel).astype(bool)
 
 
-def _cube_colour(hsv: _Hsv, colours: _ColourMap, region: np.ndarray, seed: np.ndarray) -> CubeColour | None:
+def _cube_colour(look: _Look, colours: _ColourMap, region: np.ndarray) -> CubeColour | None:
     """The colour of the object's pixels that passed the search thresholds (marker lines, holes and
     highlights left out), and the thresholds adapted to it (see the constants); None without any."""
     crop = _crop(region, 0.0)
     colours.ensure(region[crop], crop)
     flat = colours.index[crop][region[crop]]
     flat = flat[flat >= 0]
-    flat = flat[seed.ravel()[flat]]
+    flat = flat[look.search.ravel()[flat]]
     if not len(flat):
         return None
-    own = hsv.at(flat)
+    own = look.hsv.at(flat)
     hue = own.hue.astype(np.float64)
     # A circular median about the first guess: hue wraps, and a red marker's band does too.
     period = OPENCV_HUE_MAX + 1
@@ -540,6 +606,9 @@ def _cube_colour(hsv: _Hsv, colours: _ColourMap, region: np.ndarray, seed: np.nd
         saturation_min=SATURATION_FRACTION * float(np.median(own.saturation)),
         value_min=VALUE_FRACTION * value,
         value_median=value,
+        body_rgb=tuple(float(c) for c in np.median(own.rgb, axis=0)),  # type: ignore[arg-type]
+        light_rgb=tuple(float(c) for c in look.light_rgb),  # type: ignore[arg-type]
+        white_balance=look.gains,
     )
 
 
@@ -632,6 +701,61 @@ def _evidence(scene: _Scene, region: np.ndarray, edge_m: float) -> CubeEvidence:
     return cube_evidence(points, footprint, edge_m, scene.params.min_visible_faces, _touches_border(region))
 
 
+@dataclass(frozen=True, slots=True, eq=False)
+class _Look:
+    """The colour image as recorded or white-balanced on its greys (``gains`` R, G, B), in HSV, and
+    its pixels (h, w) within the search thresholds."""
+
+    gains: tuple[float, float, float]
+    hsv: _Hsv
+    search: np.ndarray
+    light_rgb: np.ndarray  # (3,) the greys' colour in this look
+
+
+def _looks(color_rgb: np.ndarray, params: SegmentationParams) -> list[_Look]:
+    """The image as recorded and, when its greys show a cast, white-balanced. Both are searched:
+    the balance rescues a cube under a strong cast, but a scene that is not grey (a yellow wall)
+    fools it, and then the recorded colours are the right ones."""
+    raw, grey = _Hsv.of(color_rgb), grey_colour(color_rgb)
+    looks = [_Look((1.0, 1.0, 1.0), raw, _search_mask(raw, params), grey)]
+    gains = white_balance_gains(color_rgb)
+    if gains != (1.0, 1.0, 1.0):
+        balanced = _Hsv.of(_balanced(color_rgb, gains))
+        looks.append(_Look(gains, balanced, _search_mask(balanced, params), grey * np.array(gains)))
+    return looks
+
+
+def _best_look(looks: Sequence[_Look], colours: _ColourMap, region: np.ndarray) -> _Look:
+    """The look in which most of the object's pixels passed the search (the recorded one on a tie)."""
+    crop = _crop(region, 0.0)
+    colours.ensure(region[crop], crop)
+    flat = colours.index[crop][region[crop]]
+    flat = flat[flat >= 0]
+    return max(looks, key=lambda look: int(np.count_nonzero(look.search.ravel()[flat])))
+
+
+def _grown(
+    scene: _Scene, look: _Look, colours: _ColourMap, region: np.ndarray, evidence: CubeEvidence, edge_m: float
+) -> tuple[np.ndarray, CubeColour | None, CubeEvidence, np.ndarray]:
+    """The chosen object's region grown with the colour adapted to it and its highlights filled
+    (see the module docstring): region, its colour, evidence and the highlight pixels (H, W)."""
+    params = scene.params
+    colour = _cube_colour(look, colours, region)
+    highlights = np.zeros(region.shape, dtype=bool)
+    if colour is None:
+        return region, None, evidence, highlights
+    if params.adapt_colour:
+        adapted = _adapt(scene, look.hsv, colours, colour, region)
+        adapted_evidence = _evidence(scene, adapted, edge_m)
+        # Grown into something that no longer looks like the cube (a green neighbour of its colour
+        # in depth contact): the search thresholds' region stands.
+        if adapted_evidence.reason is None or params.min_visible_faces == 0:
+            region, evidence = adapted, adapted_evidence
+    if params.fill_highlights:
+        highlights = _highlights(scene, look.hsv, colours, colour, region)
+    return region | highlights, colour, evidence, highlights
+
+
 def segment_cube(frame: RGBDFrame, params: SegmentationParams | None = None, edge_m: float = CUBE_EDGE_M) -> CubeMask:
     """Find the cube (edge ``edge_m``, metres) in the depth image of ``frame``.
 
@@ -644,18 +768,18 @@ def segment_cube(frame: RGBDFrame, params: SegmentationParams | None = None, edg
     shape = frame.depth_raw.shape
     if frame.color_rgb is None or frame.color_intrinsics is None:
         return _nothing(shape, "no colour stream")
-    hsv = _Hsv.of(frame.color_rgb)
-    green = _search_mask(hsv, params)
+    looks = _looks(frame.color_rgb, params)
+    green = np.logical_or.reduce([look.search for look in looks])
     if not green.any():
         return _nothing(shape, "no green pixels in the colour image")
     depth_m = frame.depth_m
     in_range = (depth_m >= params.depth_min_m) & (depth_m <= params.depth_max_m)
-    focal_px = min(frame.depth_intrinsics.fx, frame.depth_intrinsics.fy)
-    edges = depth_discontinuities(depth_m, focal_px, params.max_slant_deg)
+    edges = depth_discontinuities(depth_m, min(frame.depth_intrinsics.fx, frame.depth_intrinsics.fy),
+                                  params.max_slant_deg)
     usable = in_range & ~edges
     scene = _Scene(frame, depth_m, usable, np.where(usable, depth_m, 0.0), edges, params)
     colours = _ColourMap(frame, depth_m)
-    candidate = colours.screened(green, scene.usable, params.screen_stride_px)
+    candidate = colours.screened(green, usable, params.screen_stride_px)
     if not candidate.any():
         return _nothing(shape, f"no green pixels at {params.depth_min_m:g}-{params.depth_max_m:g} m depth")
     labels, stats = scene.regions(candidate)
@@ -671,25 +795,15 @@ def segment_cube(frame: RGBDFrame, params: SegmentationParams | None = None, edg
         return _nothing(shape, f"no object the size of the {edge_m * 1000:.0f} mm cube: {evidence[id(nearest)].reason}",
                         len(objects), nearest.area_px, evidence[id(nearest)])
     chosen = _choose_object(cubes, params)
-    region, chosen_evidence = np.isin(labels, chosen.labels), evidence[id(chosen)]
-    colour = _cube_colour(hsv, colours, region, green)
-    if params.adapt_colour and colour is not None:
-        adapted = _adapt(scene, hsv, colours, colour, region)
-        adapted_evidence = _evidence(scene, adapted, edge_m)
-        # Grown into something that no longer looks like the cube (a green neighbour of its colour
-        # in depth contact): the search thresholds' region stands.
-        if adapted_evidence.reason is None or params.min_visible_faces == 0:
-            region, chosen_evidence = adapted, adapted_evidence
-    highlights = np.zeros(shape, dtype=bool)
-    if params.fill_highlights and colour is not None:
-        highlights = _highlights(scene, hsv, colours, colour, region)
-    region |= highlights
+    region = np.isin(labels, chosen.labels)
+    look = _best_look(looks, colours, region)
+    region, colour, found, highlights = _grown(scene, look, colours, region, evidence[id(chosen)], edge_m)
     area = int(np.count_nonzero(region))
     # Pixels without depth count as region while eroding, so the outline shrinks and holes do not grow.
-    final = _morphology(region | (depth_m == 0), cv2.MORPH_ERODE, params.border_erosion_px) & region & scene.usable
+    final = _morphology(region | (depth_m == 0), cv2.MORPH_ERODE, params.border_erosion_px) & region & usable
     if not final.any():
         return _nothing(
             shape, f"green region vanished after {params.border_erosion_px} px border erosion", len(objects), area
         )
     return CubeMask(final, len(objects), area, float(np.median(depth_m[final])), parts=len(chosen.labels),
-                    colour=colour, evidence=chosen_evidence, highlight_px=int(np.count_nonzero(highlights)))
+                    colour=colour, evidence=found, highlight_px=int(np.count_nonzero(highlights)))
