@@ -179,8 +179,13 @@ def test_rejects_without_cube() -> None:
 
 def test_rejects_small_cube_for_too_few_points() -> None:
     rng = np.random.default_rng(13)
-    reason = _reason(render_burst([cube_box(corner_view(rng, distance_m=1.5), edge_m=0.1)], rng))
-    assert reason.startswith("too few cube points (") and reason.endswith(" < 1500)")
+    frames = render_burst([cube_box(corner_view(rng, distance_m=1.5), edge_m=0.1)], rng)
+    # A 100 mm cube where booth.toml says 250 mm is not the cube at all; in a booth of 100 mm cubes it
+    # is, but at 1.5 m it gives too few points.
+    assert "too small for the 250 mm cube" in _reason(frames)
+    small = observe_cube(frames, "p", edge_m=0.1)
+    assert isinstance(small, RejectedObservation)
+    assert small.reason.startswith("too few cube points (") and small.reason.endswith(" < 1500)")
 
 
 def test_rejects_two_visible_faces() -> None:
