@@ -37,6 +37,7 @@ What fails is reported (:class:`calibration.result.RejectedPlane`) with the reas
 
 from __future__ import annotations
 
+import weakref
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
 
@@ -109,7 +110,7 @@ class ScenePlaneParams:
             raise CalibrationError(f"ScenePlaneParams.min_inlier_fraction={self.min_inlier_fraction} not in (0, 1]")
 
 
-@dataclass(frozen=True, slots=True, eq=False)
+@dataclass(frozen=True, slots=True, eq=False, weakref_slot=True)
 class ScenePlane:
     """One large plane of the scene in a camera's depth frame.
 
@@ -390,22 +391,39 @@ def stereo_noise(observations: Iterable[CubeObservation]) -> dict[str, float]:
 def plane_flatness(plane: ScenePlane, noise_coefficient: float, neighbours: int = 8) -> PlaneFlatness:
     """The flatness of one camera's view of a plane (see :class:`PlaneFlatness`), its points refitted;
     ``noise_coefficient`` is the camera's ``a`` from :func:`stereo_noise` (1/m)."""
+    depth, scatter, structure, structure_sigma = _flatness_statistics(plane, neighbours)
+    return PlaneFlatness(depth, scatter / noise_coefficient, structure, structure_sigma)
+
+
+# A plane's statistics do not depend on poses or on which observations take part, but the solve
+# screens the planes again for every problem it builds (folds, refits): computed once per plane.
+_FLATNESS: weakref.WeakKeyDictionary[ScenePlane, dict[int, tuple[float, float, float, float]]] = (
+    weakref.WeakKeyDictionary())
+
+
+def _flatness_statistics(plane: ScenePlane, neighbours: int) -> tuple[float, float, float, float]:
+    """Median depth, RMS residual over ``z |d|`` (the noise ratio times ``a``), the coherent
+    structure (relative) and the standard error of its square."""
+    known = _FLATNESS.setdefault(plane, {})
+    if neighbours in known:
+        return known[neighbours]
     points = np.asarray(plane.points, dtype=np.float64)
     normal, offset, _ = fit_plane(points, np.zeros(3))
     residuals = points @ normal - offset
     depth = float(np.median(points[:, 2]))
-    expected = noise_coefficient * points[:, 2] * abs(offset)
-    noise_ratio = float(np.sqrt(np.mean((residuals / np.maximum(expected, np.finfo(float).tiny)) ** 2)))
+    scale = np.maximum(points[:, 2] * abs(offset), np.finfo(float).tiny)
+    scatter = float(np.sqrt(np.mean((residuals / scale) ** 2)))
     k = min(neighbours, len(points) - 1)
-    if k < 1:
-        return PlaneFlatness(depth, noise_ratio, 0.0, np.inf)
-    _, index = cKDTree(plane.pixels).query(plane.pixels, k=k + 1)
-    # Each point's residual times its neighbours' mean: zero on average for independent noise, the
-    # variance of the coherent part otherwise. Neighbourhoods overlap, which about doubles the variance.
-    products = residuals * residuals[index[:, 1:]].mean(axis=1)
-    coherent = float(products.mean())
-    sigma = float(products.std() * np.sqrt(2.0 / len(products)))
-    return PlaneFlatness(depth, noise_ratio, np.sqrt(max(coherent, 0.0)) / depth, sigma / depth**2)
+    structure, sigma = 0.0, np.inf
+    if k >= 1:
+        _, index = cKDTree(plane.pixels).query(plane.pixels, k=k + 1)
+        # Each point's residual times its neighbours' mean: zero on average for independent noise,
+        # the variance of the coherent part otherwise. Neighbourhoods overlap: about twice the variance.
+        products = residuals * residuals[index[:, 1:]].mean(axis=1)
+        structure = np.sqrt(max(float(products.mean()), 0.0)) / depth
+        sigma = float(products.std() * np.sqrt(2.0 / len(products))) / depth**2
+    known[neighbours] = (depth, scatter, structure, sigma)
+    return known[neighbours]
 
 
 def flatness_reason(flatness: PlaneFlatness, params: PlaneCheckParams) -> str | None:
