@@ -17,13 +17,17 @@ operator understands. Among the objects that pass, the paper's rule picks the la
 several are about as large, the nearest one wins. The region's outline is eroded: silhouette
 pixels mix cube and background depths and misregister by a pixel or two.
 
-Colour thresholds adapt to each capture. The configured ones only *search* (a broad green band);
-the object found sets its own: hue around its own median, saturation and brightness relative to
-its own, so a camera's gamma, white balance and exposure move the thresholds with the cube. Its
-darker faces and the cube's mildly shiny spots (desaturated by added white light) join it, while
-other colours stay out. Strong highlights lose the hue altogether: bright, desaturated pixels
-inside the cube's convex silhouette (a cube's image is convex) and connected to it without a
-depth discontinuity are filled in from depth, so a glossy face is not lost.
+Colour thresholds adapt to each capture. The configured ones only *search* (a broad green band),
+in the colours as recorded and, when the booth's greys show a cast, as balanced on them (a strong
+cast can turn the cube cyan; a room that is not grey, a yellow wall, fools the balance, and then
+the recorded colours are right). The object found sets its own thresholds: hue around its own
+median, saturation and brightness relative to its own, so a camera's gamma, white balance and
+exposure move them with the cube. Its darker faces and mildly shiny spots join it ring by ring,
+while other colours stay out. Strong highlights lose the hue: by dichromatic reflection a shiny
+spot is the paint's colour plus the light's (grey, or the cast's colour), so bright pixels whose
+chromaticity lies on the way from the cube's to the light's, inside the cube's convex silhouette
+(a cube's image is convex) and connected to it without a depth discontinuity, are filled in from
+depth, and a glossy face is not lost.
 """
 
 from __future__ import annotations
@@ -63,7 +67,7 @@ MAX_APPARENT_FACES = np.sqrt(3.0) * 1.25  # a cube's projection is at most sqrt(
 MAX_SPAN_DIAGONALS = 1.2  # nothing of a cube is further apart than its diagonal sqrt(3) edge
 SPAN_QUANTILES = (0.01, 0.99)  # robust extents: a few flying pixels do not make an object larger
 BORDER_PX = 2  # a region this near the image border may be cut by it: its size is a lower bound
-EVIDENCE_POINTS = 2000
+EVIDENCE_POINTS = 2000  # an object's shape statistics need no more of its points
 # White balance from the booth's own greys: the enclosure (walls, floor, ceiling) fills most of every
 # image and is neutral, so the median colour of the well-exposed pixels is the capture's cast. A
 # camera's auto white balance misjudges a light by up to ~100 mired (channel ratios within 1.6x);
@@ -73,13 +77,13 @@ MAX_CAST = 1.6
 NEGLIGIBLE_CAST = 0.04
 EXPOSED = (0.1 * CHANNEL_MAX, 0.95 * CHANNEL_MAX)  # neither dark nor clipped
 BALANCE_STRIDE = 4  # every 4th pixel of every 4th row is plenty for a median
-ADAPT_MARGIN = 0.25
+ADAPT_MARGIN = 0.25  # the adapted colour grows the object within its bounding box grown by this of its size
 # A highlight is at least a quarter of the way from the cube's chromaticity to the light's, within a
 # third of that way to either side (noise, the sRGB curve bending the mix); a light closer than this
 # (r, g, b fractions) to the cube's colour leaves nothing to tell.
 HIGHLIGHT_MIN_MIX = 0.25
 HIGHLIGHT_MAX_ASIDE = 0.35
-MIN_CHROMATICITY_SPAN = 0.03  # the adapted colour grows the object within its bounding box grown by this of its size
+MIN_CHROMATICITY_SPAN = 0.03
 
 
 @dataclass(frozen=True, slots=True)
