@@ -66,6 +66,7 @@ PLANAR_MAX_FACES = 1.5  # one face, plus a sliver of a second at grazing view, p
 MAX_APPARENT_FACES = np.sqrt(3.0) * 1.25  # a cube's projection is at most sqrt(3) faces; perspective
 MAX_SPAN_DIAGONALS = 1.2  # nothing of a cube is further apart than its diagonal sqrt(3) edge
 SPAN_QUANTILES = (0.01, 0.99)  # robust extents: a few flying pixels do not make an object larger
+MAX_BEYOND_SHARE = 0.05  # flying pixels and strays of an occluder beyond the cube's reach, at most
 BORDER_PX = 2  # a region this near the image border may be cut by it: its size is a lower bound
 EVIDENCE_POINTS = 2000  # an object's shape statistics need no more of its points
 # White balance from the booth's own greys: the enclosure (walls, floor, ceiling) fills most of every
@@ -454,6 +455,13 @@ def cube_evidence(
     points = np.asarray(points_camera, dtype=np.float64)
     points = points[:: max(1, len(points) // EVIDENCE_POINTS)]  # shape statistics need no more
     depth = float(np.median(points[:, 2]))
+    # Every point of a cube is within its diagonal of every other, so of the object's median point:
+    # a few beyond are flying pixels, more are an object larger than the cube.
+    reach = MAX_SPAN_DIAGONALS * np.sqrt(3) * edge_m
+    near = np.linalg.norm(points - np.median(points, axis=0), axis=1) <= reach
+    beyond = 1.0 - float(np.mean(near))
+    if np.count_nonzero(near) >= 3:
+        points = points[near]
     centroid = points.mean(axis=0)
     _, spreads, axes = np.linalg.svd(points - centroid, full_matrices=False)
     spans = np.ptp(np.quantile((points - centroid) @ axes.T, SPAN_QUANTILES, axis=0), axis=0)
@@ -471,11 +479,14 @@ def cube_evidence(
     what = f"green object at {depth:.2f} m ({'flat, ' if planar else ''}{size}, {share})"
     cube = f"the {edge_m * 1000:.0f} mm cube"
     reason = None
-    if area < min_visible_faces and not truncated:
+    if beyond > MAX_BEYOND_SHARE:
+        reason = (f"green object at {depth:.2f} m reaches further than the diagonal of {cube} "
+                  f"({beyond:.0%} of it more than {reach * 100:.0f} cm from its middle)")
+    elif area < min_visible_faces and not truncated:
         reason = f"{what} is too small for {cube}"
     elif planar and area > PLANAR_MAX_FACES:
         reason = f"{what} is a flat sheet larger than a face of {cube}"
-    elif not planar and (area > MAX_APPARENT_FACES or extent[0] > MAX_SPAN_DIAGONALS * np.sqrt(3) * edge_m):
+    elif not planar and (area > MAX_APPARENT_FACES or extent[0] > reach):
         reason = f"{what} is larger than {cube}"
     return CubeEvidence(depth, planar, float(area), extent, truncated, reason)
 

@@ -275,6 +275,13 @@ def test_cube_evidence_counts_faces_at_any_depth() -> None:
         assert "flat sheet" in str(cube_evidence(sheet, footprint, edge, 0.4).reason)
         truncated = cube_evidence(small, footprint / 4, edge, 0.4, truncated=True)
         assert truncated.reason is None  # cut by the image border: its size is only a lower bound
+    # Flying pixels far behind (2 % of the points, 1.3 m back) do not make the cube larger; a tenth does.
+    points, footprint = _cube_view(rng, edge, 1.0, 3)
+    for share, passes in ((0.02, True), (0.1, False)):
+        strays = points[: int(share * len(points))] + [0.0, 0.0, 1.3]
+        evidence = cube_evidence(np.concatenate([points, strays]), footprint, edge, 0.4)
+        assert (evidence.reason is None) == passes, evidence
+        assert evidence.extent_m[0] < np.sqrt(3) * edge
 
 
 def _cube_view(rng: np.random.Generator, edge: float, depth: float, faces: int) -> tuple[np.ndarray, float]:
