@@ -101,6 +101,7 @@ def assemble_result(
             CubePose(position, pose, members.get(position, ())) for position, pose in solution.cube_poses.items()
         ),
         scene_planes=solution.shared_planes(),
+        rejected_planes=solution.problem.rejected_planes,
     )
 
 
