@@ -1,7 +1,14 @@
-"""``booth.toml``: which cameras form the booth, row by row, and per-booth settings (DESIGN.md section 3)."""
+"""``booth.toml``: which cameras form the booth, row by row, and per-booth settings (DESIGN.md section 3).
+
+The optional ``[hosts]`` table names the PC that serves each camera over DDS (``booth camera-host``),
+``name = [serial, ...]``: for reporting only (which machine to look at when its cameras go), since
+DDS discovery finds the cameras without any list. A camera not named there is on the service's own
+PC (USB) or served by a host that announces its own name.
+"""
 
 from __future__ import annotations
 
+import re
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -15,6 +22,7 @@ from cameras.errors import BoothConfigError
 BOOTH_FILE = "booth.toml"
 MIN_DEPTH_SCALE_FACTOR = 0.5  # a factor outside [0.5, 2] is a typo, not a camera's scale error
 MAX_DEPTH_SCALE_FACTOR = 2.0
+HOST_NAME = re.compile(r"^[A-Za-z0-9](?:[A-Za-z0-9._-]{0,62})$")  # a hostname or a label like "pillar-2"
 
 
 class _Strict(BaseModel):
@@ -36,6 +44,18 @@ class _BoothModel(_Strict):
     depth_scale: dict[str, float] = {}
     segmentation: dict[str, float | list[float]] = {}
     capture: dict[str, int | float | str | bool] = {}
+    hosts: dict[str, list[str]] = {}
+
+    @field_validator("hosts")
+    @classmethod
+    def _plausible_hosts(cls, hosts: dict[str, list[str]]) -> dict[str, list[str]]:
+        for name, cameras in hosts.items():
+            if not HOST_NAME.match(name):
+                raise ValueError(f"host name {name!r} is not a host name (letters, digits, '.', '-', '_'; "
+                                 "at most 63 characters)")
+            if not cameras:
+                raise ValueError(f"host {name} serves no camera")
+        return hosts
 
     @field_validator("depth_scale")
     @classmethod
@@ -56,6 +76,14 @@ class _BoothModel(_Strict):
         unknown = sorted(set(self.depth_scale) - set(serials))
         if unknown:
             raise ValueError(f"depth_scale names camera {unknown[0]}, which is not in any row")
+        served: dict[str, str] = {}
+        for host, cameras in self.hosts.items():
+            for serial in cameras:
+                if serial not in serials:
+                    raise ValueError(f"hosts.{host} names camera {serial}, which is not in any row")
+                if serial in served:
+                    raise ValueError(f"camera {serial} is served by two hosts ({served[serial]} and {host})")
+                served[serial] = host
         return self
 
 
@@ -69,6 +97,7 @@ class BoothConfig:
     depth_scale: dict[str, float] = field(default_factory=dict)
     segmentation: dict[str, float | list[float]] = field(default_factory=dict)
     capture: dict[str, int | float | str | bool] = field(default_factory=dict)
+    hosts: dict[str, tuple[str, ...]] = field(default_factory=dict)
 
     @property
     def serials(self) -> tuple[str, ...]:
@@ -80,6 +109,10 @@ class BoothConfig:
             if serial in row:
                 return row_index, row.index(serial) + 1
         raise BoothConfigError(f"camera {serial} is not in booth.toml")
+
+    def host_of(self, serial: str) -> str | None:
+        """The PC ``[hosts]`` says serves ``serial`` over DDS, or None when it names none."""
+        return next((host for host, cameras in self.hosts.items() if serial in cameras), None)
 
 
 # pydantic tags a union's errors with the member it tried (``("segmentation", "hue_min", "float")``):
@@ -135,6 +168,7 @@ def parse_booth_config(data: dict[str, Any], source: str = BOOTH_FILE) -> BoothC
         depth_scale=dict(model.depth_scale),
         segmentation=dict(model.segmentation),
         capture=dict(model.capture),
+        hosts={host: tuple(cameras) for host, cameras in model.hosts.items()},
     )
 
 
@@ -172,6 +206,7 @@ def booth_config_to_toml(config: BoothConfig) -> str:
         ("depth_scale", config.depth_scale),
         ("segmentation", config.segmentation),
         ("capture", config.capture),
+        ("hosts", {host: list(cameras) for host, cameras in config.hosts.items()}),
     ):
         if values:
             lines += ["", f"[{table}]"] + [f"{_toml_value(key)} = {_toml_value(v)}" for key, v in values.items()]

@@ -28,7 +28,7 @@ from pathlib import Path
 from types import FrameType
 from typing import Any, TextIO
 
-from cameras.booth_config import load_booth_config
+from cameras.booth_config import HOST_NAME, load_booth_config
 from cameras.camera_host_devices import DeviceHost
 from cameras.camera_host_playback import PlaybackPublisher, Position, PositionFrames, PositionLibrary
 from cameras.camera_host_server import DdsCameraServer, ServedFrame, pyrealdds
@@ -57,6 +57,13 @@ def check_fps(fps: object) -> int:
     return fps
 
 
+def check_host_name(name: str | None) -> str | None:
+    """``--name`` as given (None: this machine's name); DdsError naming it when it is no host name."""
+    if name is not None and not HOST_NAME.match(name):
+        raise DdsError(f"--name: {name!r} is not a host name (letters, digits, '.', '-', '_'; at most 63 characters)")
+    return name
+
+
 class HostOutput:
     """The host's line protocol on standard output and its diagnostics on standard error."""
 
@@ -77,12 +84,12 @@ class HostOutput:
 class Participant:
     """This process's pyrealdds participant on one domain."""
 
-    def __init__(self, domain: int, role: str) -> None:
+    def __init__(self, domain: int, role: str, host_name: str | None = None) -> None:
         dds = pyrealdds()
         self.domain = check_domain(domain, "--domain")
         self.handle = dds.participant()
         try:
-            self.handle.init(self.domain, f"booth camera-host {role} @{serving_host_name()}")
+            self.handle.init(self.domain, f"booth camera-host {role} @{host_name or serving_host_name()}")
         except RuntimeError as error:
             raise DdsError(f"DDS domain {self.domain}: cannot join: {error}") from error
 
@@ -138,7 +145,7 @@ class PlaybackHost:
     """Serves the cameras of a recording set over DDS, one position at a time (see the module docstring)."""
 
     def __init__(self, root: Path, serials: Sequence[str] | None, domain: int, fps: int | None,
-                 output: HostOutput, pool: IsolatedPool) -> None:
+                 output: HostOutput, pool: IsolatedPool, host_name: str | None = None) -> None:
         self.recordings = open_recording_set(Path(root))
         booth = self.recordings.booth
         chosen = list(dict.fromkeys(serials)) if serials else list(booth.serials)
@@ -149,6 +156,7 @@ class PlaybackHost:
         self.fps = check_fps(fps if fps is not None else capture_settings(booth).profile.fps)
         self.domain = check_domain(domain, "--domain")
         self.output = output
+        self.host_name = host_name
         self.library = PositionLibrary(self.recordings, chosen, self.fps, pool)
         self.servers: dict[str, DdsCameraServer] = {}
         self.publisher: PlaybackPublisher | None = None
@@ -167,9 +175,10 @@ class PlaybackHost:
         cameras = self.library.describe()
         first = self.library.names[0]
         position = self.library.get(first)
-        participant = Participant(self.domain, "playback")
+        participant = Participant(self.domain, "playback", self.host_name)
         self._participant = participant  # the servers live on it
-        self.servers = {serial: DdsCameraServer(participant.handle, camera) for serial, camera in cameras.items()}
+        self.servers = {serial: DdsCameraServer(participant.handle, camera, self.host_name)
+                        for serial, camera in cameras.items()}
         self._warn_slow_images()
         self.publisher = PlaybackPublisher(list(self.servers), self.fps, self._publish)
         self.publisher.start(position)
@@ -213,7 +222,8 @@ class PlaybackHost:
 
 
 def run_playback_host(root: Path, serials: Sequence[str] | None = None, domain: int = DEFAULT_DOMAIN,
-                      fps: int | None = None, commands: TextIO = sys.stdin, output: HostOutput | None = None) -> int:
+                      fps: int | None = None, commands: TextIO = sys.stdin, output: HostOutput | None = None,
+                      host_name: str | None = None) -> int:
     """Run ``booth camera-host --playback ROOT`` until SIGTERM or SIGINT (see the module docstring).
 
     Bad input (no such folder, no positions, an unknown serial, a first recording that cannot be read, a
@@ -225,7 +235,7 @@ def run_playback_host(root: Path, serials: Sequence[str] | None = None, domain: 
     pool = IsolatedPool(min(READ_WORKERS_MAX, -(-cameras // CAMERAS_PER_READER)))
     host = None
     try:
-        host = PlaybackHost(root, serials, domain, fps, output, pool)
+        host = PlaybackHost(root, serials, domain, fps, output, pool, check_host_name(host_name))
         host.start()
         failure: list[BaseException] = []
 
@@ -260,7 +270,7 @@ def device_profile(booth: Path | None, fps: int | None) -> StreamProfile:
 
 def run_device_host(serials: Sequence[str] | None = None, domain: int = DEFAULT_DOMAIN, booth: Path | None = None,
                     fps: int | None = None, source_domain: int | None = None,
-                    output: HostOutput | None = None) -> int:
+                    output: HostOutput | None = None, host_name: str | None = None) -> int:
     """Run ``booth camera-host --devices`` until SIGTERM or SIGINT: this host's USB cameras (or, with
     ``source_domain``, the cameras DDS domain ``source_domain`` lists) served on ``domain`` at the profile of
     ``booth`` (a booth.toml; default 848x480 at 30 fps). Cameras that leave are disconnected and cameras
@@ -269,13 +279,14 @@ def run_device_host(serials: Sequence[str] | None = None, domain: int = DEFAULT_
     output = output or HostOutput()
     profile = device_profile(booth, fps)
     domain = check_domain(domain, "--domain")
+    host_name = check_host_name(host_name)
     if source_domain is not None and check_domain(source_domain, "--source-dds-domain") == domain:
         raise DdsError(f"--source-dds-domain {source_domain} is the domain served: a relay would serve itself")
     stop = StopSignal.install()
     host = None
     try:
-        participant = Participant(domain, "devices")
-        host = DeviceHost(serials, participant.handle, profile, source_domain, output.warn)
+        participant = Participant(domain, "devices", host_name)
+        host = DeviceHost(serials, participant.handle, profile, source_domain, output.warn, host_name)
         servers = host.open_all(host.wait_for_cameras())
         broadcast_all(servers)
         output.say("ready")

@@ -96,8 +96,9 @@ class DeviceHost:
     """Serves the devices of a librealsense context (USB, or DDS ``source_domain``) on DDS ``domain``."""
 
     def __init__(self, serials: Sequence[str] | None, participant: Any, profile: StreamProfile,
-                 source_domain: int | None, warn: Callable[[str], None]) -> None:
+                 source_domain: int | None, warn: Callable[[str], None], host_name: str | None = None) -> None:
         self.rs = _rs()
+        self.host_name = host_name
         self.wanted = list(dict.fromkeys(serials)) if serials else None
         self.participant = participant
         self.profile = profile
@@ -250,7 +251,7 @@ class DeviceHost:
 
     def _open(self, serial: str, device: Any) -> None:
         camera = self._describe(serial, device)
-        camera.server = DdsCameraServer(self.participant, camera.served)
+        camera.server = DdsCameraServer(self.participant, camera.served, self.host_name)
         try:
             for sensor, profile, stream in ((camera.depth_sensor, camera.depth_profile, "depth"),
                                             (camera.color_sensor, camera.color_profile, "color")):

@@ -261,9 +261,10 @@ def _camera_host(args: argparse.Namespace) -> int:
     if args.playback:
         if args.booth or args.source_dds_domain is not None:
             raise CameraError("--booth and --source-dds-domain go with --devices (a recording set has its booth.toml)")
-        return run_playback_host(Path(args.playback), _serials(args.serials), args.domain, args.fps)
+        return run_playback_host(Path(args.playback), _serials(args.serials), args.domain, args.fps,
+                                 host_name=args.name)
     return run_device_host(_serials(args.serials), args.domain, Path(args.booth) if args.booth else None, args.fps,
-                           args.source_dds_domain)
+                           args.source_dds_domain, host_name=args.name)
 
 
 def _add_camera_host(commands: argparse._SubParsersAction) -> None:
@@ -289,6 +290,8 @@ def _add_camera_host(commands: argparse._SubParsersAction) -> None:
                         "(default: 848x480 depth z16 and colour rgb8 at 30 fps, depth units 1 mm)")
     parser.add_argument("--source-dds-domain", metavar="M", type=int, help="--devices: relay the cameras found on "
                         "DDS domain M (bridging networks) instead of USB ones")
+    parser.add_argument("--name", metavar="HOST", help="the host name its cameras' device info announces, as "
+                        "`booth doctor` and capture errors report it (default: this machine's name)")
     parser.set_defaults(handler=_camera_host)
 
 

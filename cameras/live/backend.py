@@ -24,6 +24,7 @@ from calibration.rgbd import RGBDFrame
 from calibration.segmentation import SegmentationParams
 from cameras.booth_config import BoothConfig
 from cameras.errors import CameraDeviceError, CameraError, CameraProcessError, CameraUnavailableError
+from cameras.hosts import HostDirectory, host_losses, quiet_after_s
 from cameras.interface import (
     Burst,
     CameraHealth,
@@ -93,6 +94,7 @@ class LiveBackend:
         self._notes: dict[str, str] = {}  # serial -> what the monitor did about it (a reset, a refused reset)
         self._quarantine: dict[str, tuple[float, int]] = {}  # serial -> (left out until, crashes so far)
         self._clock = clock
+        self.hosts = HostDirectory(booth, dds_domain)  # which PC serves each camera (DDS camera hosts)
 
     @property
     def booth(self) -> BoothConfig:
@@ -189,12 +191,17 @@ class LiveBackend:
         status = self._fresh_status()
         return status.plan if status is not None else None
 
+    def status(self) -> ServerStatus | None:
+        """The camera process's view now: every camera's listing, stream and the plan (None when it is down)."""
+        return self._fresh_status()
+
     # -- open and close --------------------------------------------------------------------------
 
     def open(self, profile: StreamProfile | None = None) -> None:
         self._profile = profile or self._settings.profile
         self._open = True
         self._opened_in = 0
+        self.hosts.start()
         try:
             self._reopen_if_needed()
         except CameraProcessDownError as error:
@@ -213,6 +220,7 @@ class LiveBackend:
             self._monitor.join()
             self._monitor = None
         self.supervisor.close()
+        self.hosts.close()
         self._status = None
 
     # -- the monitor -----------------------------------------------------------------------------
@@ -288,10 +296,12 @@ class LiveBackend:
         outcomes |= {serial: CameraProcessError(serial, self._left_out(serial)) for serial in targets
                      if serial in self._booth.serials and self._left_out(serial)}
         self._capturing = set(known)
+        streaming_before = self._streaming(known)
         try:
             outcomes |= self._collect(known, frames)
         finally:
             self._capturing = set()
+        outcomes |= self._host_losses(outcomes, streaming_before)
         outcomes |= self._stillness(outcomes)
         return [CameraResult(serial, recording=o) if isinstance(o, Recording) else CameraResult(serial, error=o)
                 for serial, o in ((serial, outcomes[serial]) for serial in targets)]
@@ -318,6 +328,29 @@ class LiveBackend:
         for serial in serials:
             outcomes.setdefault(serial, CameraDeviceError(serial, "the camera process gave no result"))
         return outcomes
+
+    def _streaming(self, serials: Sequence[str]) -> set[str]:
+        """The cameras of ``serials`` streaming settled frames now (a host lost later is lost during the capture)."""
+        status = self._fresh_status()
+        if status is None:
+            return set()
+        return {serial for serial in serials if (camera := status.cameras.get(serial)) is not None
+                and camera.stream is not None and camera.stream.state == StreamState.STREAMING}
+
+    def _host_losses(self, outcomes: dict[str, Recording | CameraDeviceError],
+                     streaming_before: set[str]) -> dict[str, CameraDeviceError]:
+        """A host lost during the capture fails it whole (:func:`cameras.hosts.host_losses`)."""
+        if not any(isinstance(outcome, CameraDeviceError) for outcome in outcomes.values()):
+            return {}
+        status = self._fresh_status()
+        now, quiet_s = time.time(), quiet_after_s(self._profile.fps)
+        silent = {serial for serial in outcomes if status is None or (camera := status.cameras.get(serial)) is None
+                  or camera.stream is None or camera.stream.last_frame_s is None
+                  or now - camera.stream.last_frame_s > quiet_s}
+        errors = host_losses(outcomes, self.hosts.hosts(list(outcomes)), streaming_before, silent)
+        if errors:
+            log.error("capture abandoned whole: %s", next(iter(errors.values())).message)
+        return errors
 
     def _stillness(self, outcomes: dict[str, Recording | CameraDeviceError]) -> dict[str, CameraDeviceError]:
         """Check every recording's cube; when any moved, every camera's result is an error."""
@@ -368,6 +401,9 @@ class LiveBackend:
                        "this camera may be one, re-enumerating")
         if serial not in self._booth.serials:
             detail = (detail + "; " if detail else "") + "not in booth.toml"
+        host = self.hosts.host_of(serial)
+        if host is not None and state in (CameraState.DISCONNECTED, CameraState.FAILED):
+            detail = f"{detail} (camera host {host})" if detail else f"served by camera host {host}"
         note = self._notes.get(serial, "")
         if note and state == CameraState.FAILED:
             action = f"{action}; {note}" if action else note

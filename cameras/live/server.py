@@ -65,14 +65,16 @@ class StreamRequest:
 @dataclass(frozen=True, slots=True)
 class ListedDevice:
     """One enumerated device: its info, whether depth and colour sensors are both there, its USB
-    controller ("" unknown, ``network`` for DDS), its connection type, and the error it raised
-    while being listed (then it is not used until it lists cleanly)."""
+    controller ("" unknown, ``network`` for DDS), its connection type, the error it raised
+    while being listed (then it is not used until it lists cleanly) and the firmware the SDK
+    recommends for it."""
 
     info: DeviceInfo
     complete: bool
     controller: str = ""
     connection: str = ""
     error: str = ""
+    recommended_firmware: str = ""  # what this SDK recommends for the device ("" when it does not say)
 
 
 @dataclass(frozen=True, slots=True)
@@ -208,6 +210,7 @@ class CameraServer:
                     usb_controller_of(_info(self.rs, device, "physical_port"),
                                       _info(self.rs, device, "connection_type") or "USB"),
                     _info(self.rs, device, "connection_type"),
+                    recommended_firmware=_info(self.rs, device, "recommended_firmware_version"),
                 )
             except RuntimeError as error:
                 listed[serial] = ListedDevice(DeviceInfo(serial), complete=False, error=str(error))

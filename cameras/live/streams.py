@@ -209,10 +209,14 @@ class StreamStatus:
     restarts: int
     replaced_readers: int
     temperature_c: float | None
+    framesets: int = 0  # complete framesets read since the stream was made (settling or not): fps over a window
+    last_stamp_ms: float | None = None  # the device timestamp of the newest settled frameset ...
+    timestamp_domain: str = ""  # ... and its domain: against last_frame_s, the host's clock offset
 
 
 @dataclass(slots=True)
 class _Counters:
+    framesets: int = 0
     starts: int = 0
     stops: int = 0
     restarts: int = 0
@@ -372,12 +376,14 @@ class CameraStream:
             silent = now - self._reading.last_any_s if streaming and self._reading is not None else 0.0
             call, entered = self._in_sdk if self._in_sdk is not None else ("", now)
             counters = self._counters
+            newest = self._ring[-1] if self._ring else None
             return StreamStatus(
                 self.serial, self._state, self._problem,
                 self._reading.settle.frames if self._reading is not None else 0,
                 self._last_frame_s, silent, now - entered, call,
                 counters.dropped_frames, counters.skipped_framesets, counters.starts, counters.stops,
-                counters.restarts, counters.replaced_readers, self.temperature_c,
+                counters.restarts, counters.replaced_readers, self.temperature_c, counters.framesets,
+                newest.depth_stamp_ms if newest is not None else None, newest.domain if newest is not None else "",
             )
 
     def depth_sensor(self) -> Any:
@@ -552,6 +558,7 @@ class CameraStream:
                 return
             reading.last_any_s = now
             reading.no_color_run = 0
+            self._counters.framesets += 1
             if reading.last_depth_number is not None:
                 self._counters.dropped_frames += max(0, copied.depth_number - reading.last_depth_number - 1)
             reading.last_depth_number = copied.depth_number
