@@ -204,16 +204,21 @@ class HostProcess:
 class CameraHosts:
     """Camera hosts serving groups of one recording set's cameras on one domain (see :func:`camera_hosts`)."""
 
-    def __init__(self, recording_set: Path, groups: Sequence[Sequence[str]], domain: int, fps: float) -> None:
+    def __init__(self, recording_set: Path, groups: Sequence[Sequence[str]], domain: int, fps: float,
+                 names: Sequence[str] | None = None) -> None:
         if not float(fps).is_integer():
             raise ValueError(f"fps {fps}: a camera host serves whole frame rates (DDS profiles carry integers)")
         self.recording_set = Path(recording_set)
         self.groups = [list(group) for group in groups]
         self.domain = domain
         self.fps = int(fps)
+        if names is not None and len(names) != len(self.groups):
+            raise ValueError(f"{len(names)} host names for {len(self.groups)} hosts")
+        self.names = list(names) if names is not None else None
         self.hosts = [
             HostProcess(["--playback", str(self.recording_set), "--serials", ",".join(group), "--domain",
-                         str(domain), "--fps", str(fps)], f"camera-host {index} ({','.join(group)})")
+                         str(domain), "--fps", str(self.fps), *(["--name", self.names[index]] if self.names else [])],
+                        f"camera-host {index} ({','.join(group)})")
             for index, group in enumerate(self.groups)
         ]
         self.position: str | None = None  # the position switched to last; None: each host's first
@@ -287,11 +292,11 @@ class CameraHosts:
 
 @contextmanager
 def camera_hosts(recording_set: Path, groups: Sequence[Sequence[str]], domain: int, fps: float = 15,
-                 ready_timeout_s: float = READY_TIMEOUT_S) -> Iterator[CameraHosts]:
+                 ready_timeout_s: float = READY_TIMEOUT_S, names: Sequence[str] | None = None) -> Iterator[CameraHosts]:
     """One ``booth camera-host --playback`` process per group of serials, all on ``domain`` at ``fps`` (a whole
-    number of frames per second); yields once every host said ``ready`` (a HostError with the host's stderr
-    if one did not)."""
-    hosts = CameraHosts(recording_set, groups, domain, fps)
+    number of frames per second), each announcing the host name of ``names`` (default: this machine's);
+    yields once every host said ``ready`` (a HostError with the host's stderr if one did not)."""
+    hosts = CameraHosts(recording_set, groups, domain, fps, names)
     try:
         hosts.start(ready_timeout_s)
         yield hosts

@@ -101,6 +101,11 @@ class LiveBackend:
         return self._booth
 
     @property
+    def profile(self) -> StreamProfile:
+        """The stream profile the cameras are (to be) opened with."""
+        return self._profile
+
+    @property
     def resets(self) -> ResetPolicy:
         return self._resets
 
