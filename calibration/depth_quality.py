@@ -15,8 +15,10 @@ Two of the tool's metrics need no target but a flat surface in view (a wall, the
 :func:`calibration.scene_planes.find_scene_planes`), with inliers within several times the noise a
 D4xx should have at that depth, so a noisy camera's points still count while the rest of the scene
 does not. A point at angle ``theta`` between the plane's normal and its ray is off the plane by
-``dz |cos theta|`` for a depth error ``dz``; the subpixel RMS undoes that. Folded curtains and cloth
-are no planes: a surface counts only when it holds a good share of the image.
+``dz |cos theta|`` for a depth error ``dz``; the subpixel RMS undoes that. A surface counts only when it
+holds a good share of the image. One frame cannot tell a camera's warped depth from a curved surface:
+a curtain's folds read as noise (6 cm deep folds at 1.5 m: about 0.2 px), and a camera much noisier
+than the band (above about 0.3 px) reads lower than it is, though still above a doctor's threshold.
 """
 
 from __future__ import annotations
@@ -42,6 +44,11 @@ SAMPLE_POINTS = 4000
 RANSAC_ITERATIONS = 300
 MAX_DEPTH_M = 6.0
 MAD_TO_RMS = 1.4826
+# Depth edges (flying pixels between a near and a far surface) span a large share of the depth; a noisy
+# camera's neighbouring pixels differ by several of its sigmas, which a tight edge test would throw away
+# with the very surface that shows the noise (a 3 x 3 window spans ~3 sigma: 10 % of the depth at 4 x a
+# D4xx's typical noise at 2 m).
+EDGE_JUMP = 0.25
 
 
 @dataclass(frozen=True, slots=True)
@@ -87,7 +94,8 @@ def flat_surface(frame: RGBDFrame, baseline_m: float, rng: np.random.Generator) 
                               MIN_THRESHOLD_M, MAX_THRESHOLD_M))
     params = ScenePlaneParams(max_planes=MAX_PLANES, sample_points=SAMPLE_POINTS, ransac_iterations=RANSAC_ITERATIONS,
                               distance_threshold_m=threshold, min_inlier_fraction=MIN_SHARE,
-                              max_points_per_plane=SAMPLE_POINTS, cube_margin_px=0, max_depth_m=MAX_DEPTH_M)
+                              max_points_per_plane=SAMPLE_POINTS, cube_margin_px=0, max_depth_m=MAX_DEPTH_M,
+                              edge_jump=EDGE_JUMP)
     planes = find_scene_planes(depth_m, intrinsics, np.zeros(depth_m.shape, dtype=bool), params, rng)
     sampled = min(SAMPLE_POINTS, len(valid))
     for plane in planes:  # largest first; a surface seen edge-on is no measure of the noise

@@ -95,11 +95,14 @@ def _watch(connection: Connection, domain: int) -> None:
 
 class HostWatcher:
     """The hosts of the cameras on one DDS domain, kept fresh by a spawned watcher process (see the
-    module docstring). ``target`` is the process's function (the default runs pyrealdds)."""
+    module docstring). ``target`` is the process's function (the default runs pyrealdds); a process that
+    died is started again after ``restart_after_s``."""
 
-    def __init__(self, domain: int, target: Callable[[Connection, int], None] = _watch) -> None:
+    def __init__(self, domain: int, target: Callable[[Connection, int], None] = _watch,
+                 restart_after_s: float = RESTART_AFTER_S) -> None:
         self.domain = check_domain(domain)
         self._target = target
+        self._restart_after_s = restart_after_s
         self._spawn = multiprocessing.get_context("spawn")  # never fork a process that may hold librealsense
         self._lock = threading.Lock()
         self._view: Snapshot = {}
@@ -147,7 +150,7 @@ class HostWatcher:
                 self._serve_one_process()
             except Exception:  # the watcher must outlive any one process's failure
                 log.exception("DDS host watcher: its process failed")
-            if self._stop.wait(RESTART_AFTER_S):
+            if self._stop.wait(self._restart_after_s):
                 return
 
     def _serve_one_process(self) -> None:

@@ -632,43 +632,42 @@ def host_findings(host: HostCheck, cameras: Mapping[str, CameraCheck], profile: 
 # Text
 
 
-SYMBOLS = {Severity.OK: "ok", Severity.WARN: "WARN", Severity.FAIL: "FAIL"}
+SYMBOLS = {"ok": "ok", "warn": "WARN", "fail": "FAIL"}
 
 
-def format_report(report: DoctorReport) -> str:
-    """The report as the terminal shows it: a line per camera and host, then the findings with fixes."""
-    lines = [f"booth doctor: {SYMBOLS[report.verdict]} ({report.backend} booth, streams watched "
-             f"{report.window_s:.1f} s, {report.created_at})", ""]
+def format_report(report: Mapping[str, Any]) -> str:
+    """A report (:meth:`DoctorReport.to_dict`, or ``GET /api/doctor``'s JSON) as the terminal shows it: a
+    line per camera and host, then the findings with their fixes, worst first."""
+    lines = [f"booth doctor: {SYMBOLS[report['verdict']]} ({report['backend']} booth, streams watched "
+             f"{report['window_s']:.1f} s, {report['created_at']})", ""]
     lines.append(f"{'camera':<14} {'pos':<5} {'link':<18} {'firmware':<12} {'fps':>5} {'drop':>4} {'temp':>5} "
                  f"{'fill':>5} {'flat px':>7} verdict")
-    for camera in report.cameras:
-        position = f"{camera.row}.{camera.col}" if camera.row is not None else "-"
-        link = f"{camera.link} {camera.host}" if camera.host else camera.link
-        lines.append(f"{camera.serial:<14} {position:<5} {link[:18]:<18} {camera.firmware[:12]:<12} "
-                     f"{_num(camera.fps, 1):>5} {camera.dropped_frames:>4} {_num(camera.temperature_c, 1):>5} "
-                     f"{_pct(camera.fill_rate):>5} "
-                     f"{_num(camera.surface.subpixel_rms_px if camera.surface else None, 2):>7} "
-                     f"{SYMBOLS[camera.verdict]}")
-    if report.hosts:
+    for camera in report["cameras"]:
+        position = f"{camera['row']}.{camera['col']}" if camera["row"] is not None else "-"
+        link = f"{camera['link']} {camera['host']}" if camera["host"] else camera["link"]
+        surface = camera["surface"]
+        lines.append(f"{camera['serial']:<14} {position:<5} {link[:18]:<18} {camera['firmware'][:12]:<12} "
+                     f"{_num(camera['fps'], 1):>5} {camera['dropped_frames']:>4} {_num(camera['temperature_c'], 1):>5} "
+                     f"{_pct(camera['fill_rate']):>5} {_num(surface['subpixel_rms_px'] if surface else None, 2):>7} "
+                     f"{SYMBOLS[camera['verdict']]}")
+    if report["hosts"]:
         lines += ["", f"{'host':<28} {'link':<30} {'cameras':>7} {'MB/s used/planned/link':>24} "
                       f"{'clock ms':>9} verdict"]
-        for host in report.hosts:
-            budget = f"{host.budget_mb_s:.0f}" if host.budget_mb_s is not None else "?"
-            rates = f"{host.in_use_mb_s:.0f}/{host.planned_mb_s:.0f}/{budget}"
-            lines.append(f"{host.name[:28]:<28} {host.link[:30]:<30} {len(host.cameras):>7} {rates:>24} "
-                         f"{_num(host.clock_offset_ms, 1):>9} {SYMBOLS[host.verdict]}")
-    problems = [(None, f) for f in report.findings] + [(f"camera {c.serial}", f) for c in report.cameras
-                                                       for f in c.findings] + \
-               [(f"host {h.name}", f) for h in report.hosts for f in h.findings]
-    if problems:
-        lines += ["", "findings:"]
-        for subject, finding in sorted(problems, key=lambda item: -SEVERITY_ORDER[item[1].severity]):
-            where = f"{subject}: " if subject else ""
-            lines.append(f"  {SYMBOLS[finding.severity]:<4} {where}{finding.check}: {finding.detail}")
-            if finding.fix:
-                lines.append(f"       fix: {finding.fix}")
-    else:
-        lines += ["", "no findings: every camera streams as asked"]
+        for host in report["hosts"]:
+            budget = f"{host['budget_mb_s']:.0f}" if host["budget_mb_s"] is not None else "?"
+            rates = f"{host['in_use_mb_s']:.0f}/{host['planned_mb_s']:.0f}/{budget}"
+            lines.append(f"{host['name'][:28]:<28} {host['link'][:30]:<30} {len(host['cameras']):>7} {rates:>24} "
+                         f"{_num(host['clock_offset_ms'], 1):>9} {SYMBOLS[host['verdict']]}")
+    problems = ([("", f) for f in report["findings"]]
+                + [(f"camera {c['serial']}: ", f) for c in report["cameras"] for f in c["findings"]]
+                + [(f"host {h['name']}: ", f) for h in report["hosts"] for f in h["findings"]])
+    if not problems:
+        return "\n".join([*lines, "", "no findings: every camera streams as asked"])
+    lines += ["", "findings:"]
+    for subject, finding in sorted(problems, key=lambda item: -SEVERITY_ORDER[Severity(item[1]["severity"])]):
+        lines.append(f"  {SYMBOLS[finding['severity']]:<4} {subject}{finding['check']}: {finding['detail']}")
+        if finding["fix"]:
+            lines.append(f"       fix: {finding['fix']}")
     return "\n".join(lines)
 
 

@@ -397,6 +397,35 @@ def _add_recalibrate(commands: argparse._SubParsersAction) -> None:
     parser.set_defaults(handler=_service_command(_recalibrate))
 
 
+def _doctor(args: argparse.Namespace) -> int:
+    from service.doctor import doctor_command  # noqa: PLC0415 - keep `booth --help` fast
+
+    return doctor_command(_service_settings(args), args.json, args.window, args.link_mb_s, args.url)
+
+
+def _add_doctor(commands: argparse._SubParsersAction) -> None:
+    parser = commands.add_parser(
+        "doctor",
+        help="check the live booth: links, firmware, frame rates, drops, temperatures, depth, hosts' bandwidth",
+        description="Watch every camera's stream for a few seconds and check it as the RealSense Viewer and the "
+        "Depth Quality Tool would, for the whole booth at once: link (USB 3 or 2, DDS and its host), firmware, "
+        "the stream profile and frame rate achieved, drops, temperature, depth fill rate and a flat surface's "
+        "noise; per host the bandwidth in use and its clock offset. Each finding comes with its fix. When "
+        "`booth serve` runs it holds the cameras, so the doctor asks it (an operator token in BOOTH_TOKEN); "
+        "otherwise it opens the cameras itself, as `booth serve` would. Exit status 1 when a check failed.",
+    )
+    parser.add_argument("--json", action="store_true", help="print the report as JSON")
+    parser.add_argument("--dds-domain", metavar="N", type=int,
+                        help="also find live cameras served over DDS on domain N (as `booth serve --dds-domain N`)")
+    parser.add_argument("--data", metavar="DIR", help="data folder holding booth.toml (default: booth-data)")
+    parser.add_argument("--window", metavar="S", type=float, default=5.0,
+                        help="seconds to watch the streams (default: 5)")
+    parser.add_argument("--link-mb-s", metavar="X", type=float, default=110.0,
+                        help="MB/s one camera host's network carries (default: 110, one gigabit link)")
+    parser.add_argument("--url", help="the running service to ask (default: from the settings' host and port)")
+    parser.set_defaults(handler=_service_command(_doctor))
+
+
 def _demo(args: argparse.Namespace) -> int:
     from service.server import demo_command  # noqa: PLC0415
 
@@ -470,6 +499,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_demo(commands)
     _add_backup(commands)
     _add_camera_host(commands)
+    _add_doctor(commands)
     return parser
 
 

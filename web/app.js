@@ -5,12 +5,13 @@ import { ApiError, allows, api, authEvents, clearToken, getToken, optional, setT
 import { BoothView } from "./booth.js";
 import { announce } from "./dom.js";
 import { followEvents } from "./events.js";
+import { HealthPanel } from "./health.js";
 import { HistoryPanel } from "./history.js";
 import { JobPanel } from "./job.js";
 import { ResultPanel } from "./result.js";
 import { SessionPanel } from "./session.js";
 
-const VIEWS = ["booth", "calibration", "history"];
+const VIEWS = ["booth", "calibration", "history", "health"];
 const READER_HEALTH_MS = 10000; // readers get no event stream: the current version is polled
 const BOOTH_NAMES = { live: "Live booth", playback: "Recorded booth (playback)", virtual: "Virtual booth" };
 const $ = (id) => document.getElementById(id);
@@ -103,6 +104,7 @@ class App {
     this.job = new JobPanel(this, $("job-panel"));
     this.result = new ResultPanel(this, $("result-panel"));
     this.history = new HistoryPanel(this, $("history-panel"));
+    this.health = new HealthPanel(this, $("health-panel"));
     if (!location.hash) history.replaceState(null, "", this.canOperate ? "#booth" : "#calibration");
     // the booth (camera list, then previews) first; the rest beside it
     const booth = this.booth.load();
@@ -126,9 +128,9 @@ class App {
   signOut(message) {
     this.controller?.abort();
     clearInterval(this.healthTimer);
-    for (const part of [this.booth, this.job, this.result, this.history]) part?.destroy();
+    for (const part of [this.booth, this.job, this.result, this.history, this.health]) part?.destroy();
     $("session-body").replaceChildren();
-    this.booth = this.session = this.job = this.result = this.history = null;
+    this.booth = this.session = this.job = this.result = this.history = this.health = null;
     this.role = null;
     this.shownVersion = false;
     delete document.body.dataset.role;
@@ -175,6 +177,7 @@ class App {
     }
     document.title = `${$(`view-${this.view}`).querySelector("h2").textContent} · Booth calibration`;
     if (this.view === "history") this.history.load();
+    if (this.view === "health") this.health.show();
     if (this.view === "calibration" && !this.shownVersion && !this.job.running) {
       this.shownVersion = true;
       this.result.showCurrent();

@@ -6,6 +6,7 @@ from service.routes import (
     booth,
     calibrations,
     cameras,
+    doctor,
     events,
     exports,
     extrinsics,
@@ -17,4 +18,4 @@ from service.routes import (
 )
 
 ROUTERS = tuple(module.router for module in (exports, extrinsics, health, tokens, booth, cameras, sessions, jobs,
-                                              calibrations, events, nightly))
+                                              calibrations, events, nightly, doctor))
