@@ -65,5 +65,5 @@ def test_the_install_guide_installs_the_wheel_at_the_tested_versions() -> None:
 
 def test_the_install_guide_names_only_files_that_ship() -> None:
     guide = (DEPLOY / "INSTALL.md").read_text()
-    named = set(re.findall(r"/opt/booth/deploy/([\w.-]+)", guide))
+    named = set(re.findall(r"/opt/booth/deploy/([\w.@-]+)", guide))
     assert named and all((DEPLOY / name).is_file() for name in named)
