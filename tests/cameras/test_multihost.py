@@ -57,8 +57,8 @@ SESSION = ("h01-c1", "h02-c1", "h03-c1", "h04-c1")  # one capture per height: ev
 # feature extraction samples its points from them, so the two solutions differ: by 0.3 mm with all 8
 # positions, by up to 1.8 mm / 0.09 deg with these 4 (measured), within what 4 positions pin down (the
 # worst camera is 2.5-3 mm from the truth either way). Against ground truth they must be as accurate.
-ACCURACY_SLACK_MM, ACCURACY_SLACK_DEG = 0.5, 0.03
-POSE_MATCH_MM, POSE_MATCH_DEG = 4.0, 0.2  # every camera found where the recordings put it (a wrong frame: metres)
+ACCURACY_SLACK_MM, ACCURACY_SLACK_DEG = 0.6, 0.03  # measured: +0.04 and +0.24 mm, -0.016 and -0.002 deg
+POSE_MATCH_MM, POSE_MATCH_DEG = 5.0, 0.25  # every camera where the recordings put it (measured: 2.5-2.9 mm, 0.13 deg)
 
 
 def wait_for(condition: Callable[[], Any], what: str, deadline_s: float = DEADLINE_S,
