@@ -7,6 +7,7 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import json
+import logging
 import sqlite3
 import threading
 import uuid
@@ -26,7 +27,7 @@ from cameras.capture import (
     free_bytes,
     recover_session,
 )
-from cameras.errors import CameraError, CaptureError
+from cameras.errors import CameraError, CaptureError, HeightUnavailableError
 from cameras.interface import CameraBackend
 from cameras.isolation import IsolatedPool
 from cameras.recording_set import GROUND_TRUTH_FILE
@@ -36,6 +37,7 @@ from service.previews import Preview, render_preview
 from service.simulated_booth import simulated_ground_truth
 from service.store import IdempotentRequest, NotFoundError, SessionRecord, Store
 
+logger = logging.getLogger(__name__)
 INTERRUPTED_CAPTURE = "interrupted: the service stopped during this capture (found at start-up)"
 EVENT_BATCH = 500  # events read per query when start-up looks for captures without an end
 
@@ -130,6 +132,8 @@ class CaptureDesk:
             try:
                 return self._record(session_id, folder, height, capture_id, request)
             except Exception as error:
+                logger.warning("capture of height %s for session %s failed: %s", height, session_id, error,
+                               extra={"session_id": session_id, "capture_id": capture_id})
                 with contextlib.suppress(sqlite3.Error):  # a full database: start-up recovery ends it instead
                     self.store.add_event("capture", {"session_id": session_id, "height": height, "status": "failed",
                                                      "capture_id": capture_id, "error": str(error)})
@@ -154,6 +158,13 @@ class CaptureDesk:
             if isinstance(error, sqlite3.Error) and error.sqlite_errorcode == sqlite3.SQLITE_FULL:
                 raise self._database_full(height, error, "the capture's files were removed") from error
             raise
+        where = {"session_id": session_id, "position": result.position, "capture_id": capture_id}
+        for camera in cameras:
+            if camera["error"]:
+                logger.warning("camera %s missed %s: %s", camera["serial"], result.position, camera["error"],
+                               extra={**where, "serial": camera["serial"]})
+        logger.info("captured %s for session %s: %d cameras written, %d failed, %.1f s", result.position, session_id,
+                    len(result.written), len(result.failed), result.elapsed_s, extra=where)
         return body
 
     def _database_full(self, height: int, error: sqlite3.Error, outcome: str) -> CaptureStorageError:
@@ -169,7 +180,7 @@ class CaptureDesk:
             if isinstance(error.result, PositionCapture):
                 return error.result  # some cameras failed: the summary says which and why
             raise CaptureFailedError(str(error)) from error
-        except CaptureStorageError:
+        except (CaptureStorageError, HeightUnavailableError):
             raise
         except CameraError as error:
             raise CaptureFailedError(str(error)) from error

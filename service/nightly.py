@@ -3,15 +3,18 @@
 A night: capture the parked cube (``nightly_captures`` captures at ``nightly_height``) into a
 nightly session, then a ``nightly`` job measures every camera's drift against the current
 calibration: at each parked capture the camera's cube, mapped with the current extrinsics, is
-compared with every other camera's (median over the others of the cube-centre distance in mm and
-the rotation angle, modulo the cube's symmetries, in deg), so one bumped camera stands out while
-the others agree. No camera over ``drift_threshold_mm`` / ``_deg``: nothing changes. Otherwise the
+compared with the cube the other cameras fix (cube-centre distance in mm, rotation angle modulo the
+cube's symmetries in deg), with its uncertainty from the capture's noise, the faces and points
+seen (a partial view counts in the directions it fixes) and the calibration's own held-out error,
+so one bumped camera stands out while the others agree (``calibration.drift``). No camera both
+over ``drift_threshold_mm`` / ``_deg`` and significantly so: nothing changes. Otherwise the
 booth is recalibrated from the last full session together with tonight's captures: each drifted
-camera is first re-located on the parked cube against the cameras that did not move (symmetry
-resolved by its current pose), its old observations are carried into its new frame by that rigid
-motion, and the whole booth is solved again. The candidate is published only when the quality
-gate passes: every booth camera solved, and no camera disagreeing with the others on tonight's
-captures more than under the current calibration, beyond the margins. Whatever happens, the run
+camera is first re-located on the parked cube against the cameras that did not move (the
+correction its disagreement implies, in the directions its views fix), its old observations are
+carried into its new frame by that rigid motion, and the whole booth is solved again. The
+candidate is published only when the quality gate passes: every booth camera solved, and no
+camera disagreeing with the others on tonight's captures more than under the current
+calibration, beyond the margins. Whatever happens, the run
 is recorded (action, reason, per-camera drift) and the current version stays valid.
 
 The scheduler evaluates a 5-field cron expression in local time; a night is claimed by inserting
@@ -22,18 +25,24 @@ missed while the service was down is caught up when it starts within ``nightly_g
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import dataclasses
 import logging
+import os
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
-from datetime import date, datetime, time, timedelta
+from datetime import UTC, datetime, tzinfo
+from pathlib import Path
 from typing import TYPE_CHECKING, Any
+from zoneinfo import ZoneInfo, ZoneInfoNotFoundError
 
 import numpy as np
+from croniter import CroniterBadCronError, croniter
 
+from calibration import drift
 from calibration.camera_model import Intrinsics
-from calibration.cube_symmetry import nearest_symmetry, resolve_labelling, symmetry_transforms
 from calibration.depth_model import DepthCorrection, correct_observations
+from calibration.drift import CalibrationSigma, CameraDrift, moved_cameras
 from calibration.graph_calibration import GraphParams, calibrate_paper
 from calibration.observation import CubeObservation, RejectedObservation
 from calibration.refinement import RefinementParams
@@ -52,14 +61,15 @@ if TYPE_CHECKING:
 
 logger = logging.getLogger(__name__)
 M_TO_MM = 1000.0
-MIN_OTHERS = 2  # a camera's drift needs at least this many other cameras on the same parked capture
 UNCHANGED_MM = 0.01  # a pose this close to the session's needs no correction of its old observations
 UNCHANGED_DEG = 0.001
 SCHEDULER_MAX_SLEEP_S = 60.0  # the scheduler re-reads the clock at least this often (clock changes, DST)
-CRON_SEARCH_DAYS = 400  # a cron expression that matches no day in this long is an error
 GLOBAL_METHOD = "global"  # the pipeline's refined method; anything else re-solves with the paper's graph
 NIGHTLY_PREFIX = "night"  # tonight's positions are renamed night-<name> beside the session's
-CRON_FIELDS = (("minute", 0, 59), ("hour", 0, 23), ("day of month", 1, 31), ("month", 1, 12), ("day of week", 0, 7))
+CRON_FIELD_NAMES = ("minute", "hour", "day of month", "month", "day of week")  # croniter's seconds: not offered
+CRON_FIELD_COUNT = len(CRON_FIELD_NAMES)
+CRON_MACROS = ("@yearly", "@annually", "@monthly", "@weekly", "@daily", "@midnight", "@hourly")
+LOCALTIME = Path("/etc/localtime")
 
 
 class CronError(ServiceError, ValueError):
@@ -72,196 +82,113 @@ class CronError(ServiceError, ValueError):
 
 @dataclass(frozen=True, slots=True)
 class CronSchedule:
-    """A parsed 5-field cron expression (minute hour day-of-month month day-of-week), local time."""
+    """A cron expression (``minute hour day-of-month month day-of-week``, names like ``MON`` or ``JAN``,
+    or a macro like ``@daily``) evaluated by croniter in the local time of the datetimes it is given."""
 
-    minutes: frozenset[int]
-    hours: frozenset[int]
-    days: frozenset[int]
-    months: frozenset[int]
-    weekdays: frozenset[int]  # 0 = Sunday
-    any_day: bool
-    any_weekday: bool
-
-    def matches_day(self, day: date) -> bool:
-        if day.month not in self.months:
-            return False
-        weekday = (day.weekday() + 1) % 7
-        if self.any_day or self.any_weekday:
-            return (self.any_day or day.day in self.days) and (self.any_weekday or weekday in self.weekdays)
-        return day.day in self.days or weekday in self.weekdays  # cron: either restriction matches
-
-    def times(self) -> list[time]:
-        return sorted(time(hour, minute) for hour in self.hours for minute in self.minutes)
+    expression: str
 
     def previous(self, now: datetime) -> datetime:
         """The latest slot at or before ``now`` (aware, local time)."""
-        for offset in range(CRON_SEARCH_DAYS):
-            day = now.date() - timedelta(days=offset)
-            if not self.matches_day(day):
-                continue
-            for slot_time in reversed(self.times()):
-                slot = datetime.combine(day, slot_time, tzinfo=now.tzinfo)
-                if slot <= now:
-                    return slot
-        raise CronError("the cron expression matches no time in the last 400 days")
+        if self._matches(now):
+            return now.replace(second=0, microsecond=0)
+        return croniter(self.expression, now).get_prev(datetime)
 
     def next(self, now: datetime) -> datetime:
         """The first slot after ``now``."""
-        for offset in range(CRON_SEARCH_DAYS):
-            day = now.date() + timedelta(days=offset)
-            if not self.matches_day(day):
-                continue
-            for slot_time in self.times():
-                slot = datetime.combine(day, slot_time, tzinfo=now.tzinfo)
-                if slot > now:
-                    return slot
-        raise CronError("the cron expression matches no time in the next 400 days")
+        return croniter(self.expression, now).get_next(datetime)
 
-
-def _field_values(text: str, name: str, low: int, high: int) -> frozenset[int]:
-    values: set[int] = set()
-    for part in text.split(","):
-        body, _, step_text = part.partition("/")
-        try:
-            step = int(step_text) if step_text else 1
-            if body == "*":
-                start, end = low, high
-            elif "-" in body:
-                start, end = (int(v) for v in body.split("-", 1))
-            else:
-                start = end = int(body)
-        except ValueError as error:
-            raise CronError(f"cron {name} field {text!r}: not a number, range, list or step") from error
-        if step < 1 or not low <= start <= end <= high:
-            raise CronError(f"cron {name} field {text!r}: values must lie in {low}-{high}")
-        values.update(range(start, end + 1, step))
-    return frozenset(values)
+    def _matches(self, now: datetime) -> bool:
+        return bool(croniter.match(self.expression, now.replace(second=0, microsecond=0)))
 
 
 def parse_cron(expression: str) -> CronSchedule:
-    """Parse ``minute hour day-of-month month day-of-week`` (``*``, lists, ranges, ``/step``)."""
-    parts = expression.split()
-    if len(parts) != len(CRON_FIELDS):
+    """Check a cron expression: 5 fields or one of the macros (``@daily``, ``@weekly``, ...)."""
+    text = " ".join(expression.split())
+    if text.startswith("@"):
+        if text not in CRON_MACROS:
+            raise CronError(f"cron {expression!r}: unknown macro (use one of {', '.join(CRON_MACROS)})")
+    elif len(text.split()) != CRON_FIELD_COUNT:
         raise CronError(f"cron {expression!r}: needs 5 fields (minute hour day-of-month month day-of-week)")
-    minutes, hours, days, months, weekdays = (
-        _field_values(text, name, low, high) for text, (name, low, high) in zip(parts, CRON_FIELDS, strict=True)
-    )
-    return CronSchedule(minutes, hours, days, months, frozenset(d % 7 for d in weekdays),
-                        any_day=parts[2] == "*", any_weekday=parts[4] == "*")
+    try:
+        croniter(text)
+    except (CroniterBadCronError, ValueError) as error:
+        raise CronError(f"cron {expression!r}: {_bad_field(text) or error}") from error
+    return CronSchedule(text)
+
+
+def _bad_field(text: str) -> str:
+    """Which field of a 5-field expression croniter refuses, to name it ("" when none alone is)."""
+    parts = text.split()
+    for index, name in enumerate(CRON_FIELD_NAMES if len(parts) == CRON_FIELD_COUNT else ()):
+        alone = " ".join(part if other == index else "*" for other, part in enumerate(parts))
+        try:
+            croniter(alone)
+        except (CroniterBadCronError, ValueError):
+            return f"the {name} field {parts[index]!r} is not a valid value, list, range or step"
+    return ""
 
 
 def slot_key(slot: datetime) -> str:
-    """The key a night is claimed by: its scheduled local time, to the minute, with the UTC offset."""
-    return slot.isoformat(timespec="minutes")
+    """The key a night is claimed by: its scheduled local wall-clock time, to the minute, without the
+    UTC offset, so the hour the clock repeats when summer time ends is still one night."""
+    return slot.replace(tzinfo=None).isoformat(timespec="minutes")
 
 
 def due_slot(schedule: CronSchedule, now: datetime, grace_s: float) -> datetime | None:
     """The slot to run now: the latest one at or before ``now`` if it is at most ``grace_s`` old."""
     slot = schedule.previous(now)
-    return slot if (now - slot).total_seconds() <= grace_s else None
+    return slot if now.timestamp() - slot.timestamp() <= grace_s else None  # real seconds, also across DST
+
+
+def local_now() -> datetime:
+    """Now, in the system's time zone with its daylight-saving rules (``/etc/localtime``, or ``$TZ``)."""
+    return datetime.now(_local_zone())
+
+
+def _local_zone() -> tzinfo:
+    name = os.environ.get("TZ", "").removeprefix(":")
+    with contextlib.suppress(ValueError, OSError, ZoneInfoNotFoundError):
+        if name:
+            return ZoneInfo(name)
+        with LOCALTIME.open("rb") as file:
+            return ZoneInfo.from_file(file, key="localtime")
+    zone = datetime.now().astimezone().tzinfo  # a fixed offset: right except across a change of offset
+    return zone if zone is not None else UTC
 
 
 # --------------------------------------------------------------------------------------------
 # Drift
 
 
-@dataclass(frozen=True, slots=True)
-class CameraDrift:
-    """One camera on tonight's captures under one calibration: its disagreement with the others.
-
-    ``mm`` / ``deg``: mean over the parked captures of the median (over the other cameras) cube
-    centre distance / rotation angle; None when it was not measured, and ``note`` says why.
-    """
-
-    serial: str
-    mm: float | None
-    deg: float | None
-    captures: int
-    note: str = ""
-
-    def as_dict(self) -> dict[str, Any]:
-        return {"serial": self.serial, "mm": self.mm, "deg": self.deg, "captures": self.captures, "note": self.note}
+def calibration_sigma(document: ExtrinsicsDocument) -> dict[str, CalibrationSigma]:
+    """How well the calibration predicts each camera's cube at a new capture: its held-out error
+    (the global method), else its residuals (the paper method); cameras with neither are left to
+    ``calibration.drift``'s default."""
+    sigma = {}
+    for camera in document.cameras:
+        mm, deg = camera.heldout_mm, camera.heldout_deg
+        if mm is None or deg is None:
+            mm, deg = camera.residual_mm, camera.residual_deg
+        if mm is not None and deg is not None:
+            sigma[camera.serial] = CalibrationSigma(float(mm), float(deg))
+    return sigma
 
 
-def _pairwise_disagreement(poses: Mapping[str, np.ndarray]) -> dict[str, tuple[float, float]]:
-    serials = list(poses)
-    stacked = np.array([poses[s] for s in serials])
-    centres = stacked[:, :3, 3]
-    distances = np.linalg.norm(centres[:, None] - centres[None], axis=-1) * M_TO_MM
-    relative = np.einsum("aji,bjk->abik", stacked[:, :3, :3], stacked[:, :3, :3])  # R_a^T R_b
-    _, angles = nearest_symmetry(relative)
-    disagreement = {}
-    for index, serial in enumerate(serials):
-        others = [j for j in range(len(serials)) if j != index]
-        disagreement[serial] = (float(np.median(distances[index, others])),
-                                float(np.degrees(np.median(angles[index, others]))))
-    return disagreement
-
-
-def measure_drift(observations: Sequence[CubeObservation], transforms: Mapping[str, np.ndarray],
+def measure_drift(observations: Sequence[CubeObservation], document: ExtrinsicsDocument,
                   serials: Sequence[str]) -> dict[str, CameraDrift]:
-    """Every booth camera's disagreement with the others on the parked captures under ``transforms``."""
-    by_position: dict[str, dict[str, np.ndarray]] = {}
-    for observation in observations:
-        if observation.serial in transforms:
-            by_position.setdefault(observation.position, {})[observation.serial] = (
-                transforms[observation.serial] @ observation.camera_from_cube
-            )
-    values: dict[str, list[tuple[float, float]]] = {serial: [] for serial in serials}
-    for poses in by_position.values():
-        if len(poses) > MIN_OTHERS:
-            for serial, value in _pairwise_disagreement(poses).items():
-                values.setdefault(serial, []).append(value)
-    drift = {}
-    for serial in serials:
-        measured = values.get(serial, [])
-        if not measured:
-            note = "not calibrated" if serial not in transforms else "did not see the parked cube with 3 faces"
-            drift[serial] = CameraDrift(serial, None, None, 0, note)
-            continue
-        mm, deg = np.mean(measured, axis=0)
-        drift[serial] = CameraDrift(serial, float(mm), float(deg), len(measured))
-    return drift
+    """Every booth camera's drift on the parked captures under one calibration (see ``calibration.drift``)."""
+    return drift.measure_drift(observations, document.transforms(), serials, calibration_sigma(document))
 
 
-def drifted(drift: Mapping[str, CameraDrift], threshold_mm: float, threshold_deg: float) -> list[str]:
-    """Cameras whose drift exceeds either threshold, in the given order."""
-    return [s for s, d in drift.items() if d.mm is not None and (d.mm > threshold_mm or (d.deg or 0) > threshold_deg)]
+def drift_dict(camera: CameraDrift) -> dict[str, Any]:
+    """One camera's drift as the night's record holds it (mm, deg, their 1-sigma, significance)."""
+    return {"serial": camera.serial, "mm": camera.mm, "deg": camera.deg, "sigma_mm": camera.sigma_mm,
+            "sigma_deg": camera.sigma_deg, "significance": camera.significance, "captures": camera.captures,
+            "faces": camera.faces, "note": camera.note}
 
 
 # --------------------------------------------------------------------------------------------
 # Relocation and recalibration
-
-
-def _mean_pose(poses: np.ndarray) -> np.ndarray:
-    """Chordal mean (4, 4) of poses (N, 4, 4) already in one cube labelling."""
-    u, _, vt = np.linalg.svd(poses[:, :3, :3].sum(axis=0))
-    rotation = u @ np.diag([1.0, 1.0, np.sign(np.linalg.det(u @ vt))]) @ vt
-    mean = np.eye(4)
-    mean[:3, :3], mean[:3, 3] = rotation, poses[:, :3, 3].mean(axis=0)
-    return mean
-
-
-def relocate(serial: str, observations: Sequence[CubeObservation], transforms: Mapping[str, np.ndarray],
-             stable: Sequence[str]) -> np.ndarray | None:
-    """The new ``T_reference_from_camera`` of a moved camera from the parked captures, or None.
-
-    At each capture the stable cameras' cubes (current extrinsics) are averaged; the moved camera
-    must see that cube: of the 24 symmetric answers the one nearest its current pose is taken.
-    """
-    estimates = []
-    for position in sorted({o.position for o in observations if o.serial == serial}):
-        here = {o.serial: o for o in observations if o.position == position}
-        anchors = [s for s in stable if s in here and s in transforms]
-        if len(anchors) < MIN_OTHERS:
-            continue
-        poses = np.array([transforms[s] @ here[s].camera_from_cube for s in anchors])
-        labels = resolve_labelling(poses)
-        cube = _mean_pose(poses @ symmetry_transforms()[labels])
-        candidates = cube @ symmetry_transforms() @ invert_transform(here[serial].camera_from_cube)
-        angles = [rotation_angle_deg(transforms[serial], candidate) for candidate in candidates]
-        estimates.append(candidates[int(np.argmin(angles))])
-    return _mean_pose(np.array(estimates)) if estimates else None
 
 
 def carry_observation(observation: CubeObservation, new_from_old: np.ndarray) -> CubeObservation:
@@ -322,8 +249,9 @@ def recalibrate(session_observations: Sequence[CubeObservation], rejected: Seque
     target = dict(transforms)
     relocated = {}
     parked_now = corrected(parked, current, intrinsics or {})
+    sigma = calibration_sigma(current)
     for serial in moved:
-        pose = relocate(serial, parked_now, transforms, stable)
+        pose = drift.relocate(serial, parked_now, transforms, stable, sigma)
         if pose is not None:
             relocated[serial] = target[serial] = pose
     carried = []
@@ -359,12 +287,12 @@ def _observations(recordings: RecordingSet, workers: int, context: JobContext,
     return found, rejected, depth_intrinsics(outcomes)
 
 
-def _scores(drift: Mapping[str, CameraDrift]) -> dict[str, dict[str, float | None]]:
-    return {serial: {"mm": d.mm, "deg": d.deg} for serial, d in drift.items()}
+def _scores(drifts: Mapping[str, CameraDrift]) -> dict[str, dict[str, float | None]]:
+    return {serial: {"mm": d.mm, "deg": d.deg} for serial, d in drifts.items()}
 
 
-def _drift_table(drift: Mapping[str, CameraDrift]) -> list[dict[str, Any]]:
-    return [d.as_dict() for d in drift.values()]
+def _drift_table(drifts: Mapping[str, CameraDrift]) -> list[dict[str, Any]]:
+    return [drift_dict(d) for d in drifts.values()]
 
 
 class NightlyHandler:
@@ -379,12 +307,13 @@ class NightlyHandler:
         tonight = open_recording_set(spec.session_folder)
         parked, _, parked_intrinsics = _observations(tonight, config.workers, context, "features (parked cube)")
         serials = list(tonight.booth.serials)
-        drift = measure_drift(corrected(parked, current, parked_intrinsics), current.transforms(), serials)
-        moved = drifted(drift, config.drift_threshold_mm, config.drift_threshold_deg)
-        details: dict[str, Any] = {"drift": _drift_table(drift), "moved": moved, "booth": serials,
-                                   "thresholds": {"mm": config.drift_threshold_mm, "deg": config.drift_threshold_deg}}
-        if not any(d.mm is not None for d in drift.values()):
-            raise JobRefusedError("no camera saw the parked cube with 3 faces: drift could not be measured")
+        drifts = measure_drift(corrected(parked, current, parked_intrinsics), current, serials)
+        moved = moved_cameras(drifts, config.drift_threshold_mm, config.drift_threshold_deg)
+        details: dict[str, Any] = {"drift": _drift_table(drifts), "moved": moved, "booth": serials,
+                                   "thresholds": {"mm": config.drift_threshold_mm, "deg": config.drift_threshold_deg,
+                                                  "significance": drift.DriftParams().significance}}
+        if not any(d.measured for d in drifts.values()):
+            raise JobRefusedError("no camera saw the parked cube together with two others: drift could not be measured")
         if not moved:
             return JobOutcome(None, {}, details)
         full = context.store.session(int(params["full_session_id"]))
@@ -398,11 +327,10 @@ class NightlyHandler:
         candidate = recalibrate(observations, rejected, parked, session_set, current, session_poses, moved, source,
                                 spec.job.method, {**parked_intrinsics, **intrinsics})
         check_usable(candidate.document)
-        after = measure_drift(corrected(parked, candidate.document, parked_intrinsics),
-                              candidate.document.transforms(), serials)
+        after = measure_drift(corrected(parked, candidate.document, parked_intrinsics), candidate.document, serials)
         details.update(candidate_drift=_drift_table(after), relocated=sorted(candidate.relocated),
                        not_relocated=list(candidate.not_relocated),
-                       scores={"current": _scores(drift), "candidate": _scores(after)})
+                       scores={"current": _scores(drifts), "candidate": _scores(after)})
         return JobOutcome(candidate.document.model_dump_json(), {"nightly": details, **candidate.views}, details)
 
     def finish(self, job: JobRecord, outcome: JobOutcome, worker: Worker) -> None:
@@ -410,9 +338,8 @@ class NightlyHandler:
         details = outcome.details
         if outcome.document_json is None:
             worst = max((d for d in details["drift"] if d["mm"] is not None), key=lambda d: d["mm"])
-            reason = (f"no camera drifted beyond {details['thresholds']['mm']:g} mm / "
-                      f"{details['thresholds']['deg']:g} deg (largest: {worst['serial']} {worst['mm']:.2f} mm, "
-                      f"{worst['deg']:.3f} deg)")
+            reason = (f"no camera drifted significantly beyond {details['thresholds']['mm']:g} mm / "
+                      f"{details['thresholds']['deg']:g} deg (largest: {worst['serial']} {_with_sigma(worst)})")
             worker.finish_without_version(job, {"action": "none", "reason": reason})
             _record_night(worker.store, slot, "succeeded", "none", reason, details, None)
             return
@@ -435,6 +362,15 @@ class NightlyHandler:
         _record_night(worker.store, slot, str(status), "none", f"the nightly job {status}: {error}", {}, None)
 
 
+def _with_sigma(camera: Mapping[str, Any]) -> str:
+    """``0.31 +- 0.40 mm, 0.050 +- 0.060 deg (1.2 sigma)`` for one camera's drift record."""
+    text = f"{camera['mm']:.2f} mm, {camera['deg']:.3f} deg"
+    if camera.get("sigma_mm") is not None:
+        text = (f"{camera['mm']:.2f} +- {camera['sigma_mm']:.2f} mm, {camera['deg']:.3f} +- "
+                f"{camera['sigma_deg']:.3f} deg ({camera['significance']:.1f} sigma)")
+    return text
+
+
 def _gate_scores(scores: Mapping[str, Mapping[str, float | None]]) -> dict[str, CameraScore]:
     return {serial: CameraScore(value["mm"], value["deg"]) for serial, value in scores.items()}
 
@@ -445,6 +381,8 @@ def _record_night(store: Store, slot: str, status: str, action: str, reason: str
         return
     store.update_night(slot, status=status, action=action, reason=reason, details=details, version=version,
                        finished_at=utc_now())
+    logger.log(logging.WARNING if status == "failed" else logging.INFO, "nightly %s %s, %s: %s", slot, status,
+               action, reason, extra={"slot": slot, "version": version})
     store.add_event("nightly", {"slot": slot, "status": status, "action": action, "reason": reason,
                                 "version": version})
 
@@ -459,6 +397,7 @@ def start_night(context: ServiceContext, slot: str) -> NightlyRunRecord | None:
     if not store.claim_night(slot):
         return None
     store.add_event("nightly", {"slot": slot, "status": "running", "action": "capturing"})
+    logger.info("nightly %s started: capturing the parked cube", slot, extra={"slot": slot})
     skip = _precondition(context)
     if skip is not None:
         _record_night(store, slot, "skipped", "none", skip, {}, None)
@@ -519,7 +458,7 @@ class NightlyScheduler:
         self.grace_s = grace_s
         self.store = store
         self.start = start
-        self.clock = clock or (lambda: datetime.now().astimezone())
+        self.clock = clock or local_now
 
     def tick(self) -> str | None:
         """Start the due slot if no process has run it yet; returns the slot started (or None)."""
@@ -531,7 +470,7 @@ class NightlyScheduler:
 
     def seconds_to_next(self) -> float:
         now = self.clock()
-        return min(SCHEDULER_MAX_SLEEP_S, max(0.0, (self.schedule.next(now) - now).total_seconds()))
+        return min(SCHEDULER_MAX_SLEEP_S, max(0.0, self.schedule.next(now).timestamp() - now.timestamp()))
 
     async def run(self, stop: asyncio.Event) -> None:
         """Tick now (catch-up) and at every slot until ``stop``; the night runs in a thread.

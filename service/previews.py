@@ -14,6 +14,7 @@ from calibration.features import FeatureParams, observe_cube_with_diagnostics
 from calibration.observation import CubeObservation
 from calibration.rgbd import RGBDFrame
 from calibration.transforms import apply_transform
+from cameras.capture import partial_view_note
 from service.errors import CaptureFailedError
 
 JPEG_QUALITY = 85
@@ -67,9 +68,12 @@ def render_preview(frame: RGBDFrame, params: FeatureParams, edge_m: float) -> Pr
         image[region] = (image[region] * (1 - MASK_ALPHA) + tint * MASK_ALPHA).astype(np.uint8)
         contours, _ = cv2.findContours(region.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
         cv2.drawContours(image, contours, -1, MASK_COLOUR_RGB, 2)
-    three = diagnostics is not None and isinstance(diagnostics.result, CubeObservation)
-    if diagnostics is not None:
-        note = "" if three else getattr(diagnostics.result, "reason", "")
+    result = diagnostics.result if diagnostics is not None else None
+    three = isinstance(result, CubeObservation) and result.complete
+    if isinstance(result, CubeObservation):
+        note = "" if three else partial_view_note(result)
+    elif result is not None:
+        note = result.reason
     ok, encoded = cv2.imencode(".jpg", cv2.cvtColor(image, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])
     if not ok:
         raise CaptureFailedError(f"camera {frame.serial}: the preview could not be encoded")

@@ -12,10 +12,12 @@ from service.routes import (
     extrinsics,
     health,
     jobs,
+    metrics,
     nightly,
+    problems,
     sessions,
     tokens,
 )
 
 ROUTERS = tuple(module.router for module in (exports, extrinsics, health, tokens, booth, cameras, sessions, jobs,
-                                              calibrations, events, nightly, doctor))
+                                              calibrations, events, nightly, problems, metrics, doctor))

@@ -165,8 +165,6 @@ def test_the_wheel_serves_the_operator_page_with_no_request_leaving_the_machine(
         url.endswith("/styles.css") for url in network.requested)
 
 
-@pytest.mark.xfail(strict=True, reason="/docs loads Swagger UI from a CDN until the service serves it from local "
-                                       "assets (issue 17 item 3, the service-ops engineer); remove this mark then")
 def test_the_wheel_serves_the_api_docs_with_no_request_leaving_the_machine(served: str, browser: Browser) -> None:
     network = LoopbackOnly()
     context = browser.new_context()
