@@ -433,6 +433,7 @@ def _add_doctor(commands: argparse._SubParsersAction) -> None:
     parser.add_argument("--link-mb-s", metavar="X", type=float, default=110.0,
                         help="MB/s one camera host's network carries (default: 110, one gigabit link)")
     parser.add_argument("--url", help="the running service to ask (default: from the settings' host and port)")
+    _add_config(parser)
     parser.set_defaults(handler=_service_command(_doctor))
 
 

@@ -84,7 +84,8 @@ def test_the_route_reports_every_camera_and_says_a_recorded_booth_streams_nothin
     assert response.status_code == 200 and response.headers["cache-control"] == "no-store"
     report = response.json()
     assert report["backend"] == "playback" and report["source"] == "service" and report["verdict"] == "warn"
-    assert [f["check"] for f in report["findings"]] == ["booth"] and "nothing streams" in report["findings"][0]["detail"]
+    assert [f["check"] for f in report["findings"]] == ["booth"]
+    assert "nothing streams" in report["findings"][0]["detail"]
     cameras = {camera["serial"]: camera for camera in report["cameras"]}
     assert len(cameras) == 12 and {(c["row"], c["col"]) for c in cameras.values()} == {
         (row, col) for row in (1, 2, 3) for col in (1, 2, 3, 4)}
