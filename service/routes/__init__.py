@@ -6,6 +6,7 @@ from service.routes import (
     booth,
     calibrations,
     cameras,
+    doctor,
     events,
     exports,
     extrinsics,
@@ -19,4 +20,4 @@ from service.routes import (
 )
 
 ROUTERS = tuple(module.router for module in (exports, extrinsics, health, tokens, booth, cameras, sessions, jobs,
-                                              calibrations, events, nightly, problems, metrics))
+                                              calibrations, events, nightly, problems, metrics, doctor))
