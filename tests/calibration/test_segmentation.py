@@ -278,7 +278,7 @@ def test_cube_evidence_counts_faces_at_any_depth() -> None:
     # Flying pixels far behind (2 % of the points, 1.3 m back) do not make the cube larger; a tenth does.
     points, footprint = _cube_view(rng, edge, 1.0, 3)
     for share, passes in ((0.02, True), (0.1, False)):
-        strays = points[: int(share * len(points))] + [0.0, 0.0, 1.3]
+        strays = points[: int(share * len(points))] + np.array([0.0, 0.0, 1.3])
         evidence = cube_evidence(np.concatenate([points, strays]), footprint, edge, 0.4)
         assert (evidence.reason is None) == passes, evidence
         assert evidence.extent_m[0] < np.sqrt(3) * edge
