@@ -9,6 +9,7 @@ import numpy as np
 from rosbags.rosbag1 import Reader
 
 from cameras.bag_writer import write_bag
+from cameras.container import LEAD_FRAMES_TOPIC
 from tests.conftest import make_recording
 
 # what every librealsense recording of a depth + colour device holds
@@ -49,7 +50,9 @@ def test_generated_bag_has_the_real_files_topics_types_and_digests(
     for topic, msgtype in CORE_LAYOUT.items():
         assert real[topic] == msgtype, f"the real file disagrees with the expected layout at {topic}"
         assert ours.get(topic) == msgtype, f"generated bag lacks {topic} ({msgtype})"
-    extra = {t for t in ours if t not in real and not re.fullmatch(r"/device_0/sensor_\d/option/.+", t)}
+    # our one addition, outside librealsense's /device_N tree (which it ignores): DESIGN.md's lead frames
+    extra = {t for t in ours if t not in real and t != LEAD_FRAMES_TOPIC
+             and not re.fullmatch(r"/device_0/sensor_\d/option/.+", t)}
     assert not extra, f"topics a real recording never has: {sorted(extra)}"
     for msgtype, digest in our_digests.items():
         assert real_digests[msgtype] == digest, f"{msgtype} definition differs from librealsense's"

@@ -60,12 +60,14 @@ def test_cli_json_output_of_a_db3(tmp_path: Path, rng: np.random.Generator, caps
     report = json.loads(capsys.readouterr().out)
     assert report["device"]["serial"] == "213622070101"
     assert report["container"].startswith("ROS2")
+    # the file holds the 3-frame burst after one lead frame (rs.pipeline playback drops leading framesets)
+    assert report["lead_frames"] == 1
     assert [(s["kind"], s["frame_count"], s["width"]) for s in report["streams"]] == [
-        ("Depth", 3, 424),
-        ("Color", 3, 320),
+        ("Depth", 4, 424),
+        ("Color", 4, 320),
     ]
     assert report["streams"][1]["intrinsics"]["model"] == "inverse_brown_conrady"
-    assert report["streams"][0]["span_s"] == pytest.approx(2 * 0.03325, abs=1e-6)
+    assert report["streams"][0]["span_s"] == pytest.approx(2 * 0.03325 + 1 / 30, abs=1e-6)  # lead: one period earlier
 
 
 def test_cli_text_output_and_errors(tmp_path: Path, rng: np.random.Generator, capsys: pytest.CaptureFixture) -> None:
