@@ -59,12 +59,20 @@ def recordings(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPath
 
 
 def test_every_recording_gives_a_frameset_through_rs_pipeline(recordings: list[Path]) -> None:
-    framesets = map_isolated(pipeline_framesets, [(path,) for path in recordings], 2)
-
     assert len(recordings) == 96
-    empty = [path.name for path, count in zip(recordings, framesets, strict=True) if not isinstance(count, int)
-             or count == 0]
-    assert empty == [], f"{len(empty)} of {len(recordings)} files give no frameset: {empty[:5]}"
+    empty = _empty(recordings)
+    # The SDK's playback crashes about once in 750 files and, rarely, drops every frameset of one
+    # run (seen once in 192 on CI); a user's script that tries again gets the file's frames.
+    empty = _empty(empty)
+    assert empty == [], f"{len(empty)} of {len(recordings)} files give no frameset twice: {[p.name for p in empty]}"
+
+
+def _empty(paths: list[Path]) -> list[Path]:
+    """The files of ``paths`` that gave no frameset (or crashed the worker)."""
+    if not paths:
+        return []
+    framesets = map_isolated(pipeline_framesets, [(path,) for path in paths], 2)
+    return [path for path, count in zip(paths, framesets, strict=True) if not isinstance(count, int) or count == 0]
 
 
 def test_the_reader_returns_exactly_the_burst(recordings: list[Path]) -> None:
