@@ -106,7 +106,19 @@ class HostProcess:
         self._stderr: IO[str] | None = None
 
     def start(self, ready_timeout_s: float = READY_TIMEOUT_S) -> None:
-        """Start the process and wait for its ``ready`` line."""
+        """Start the process and wait for its ``ready`` line; a process the SDK crashed (ended by a
+        signal: a segfault before "ready" was seen in a run of the suite) is started once
+        more, as systemd's ``Restart=always`` does for the booth's camera hosts."""
+        try:
+            self._start(ready_timeout_s)
+        except HostError:
+            code = self.process.poll() if self.process else None
+            if code is None or code >= 0:
+                raise
+            self.end()
+            self._start(ready_timeout_s)
+
+    def _start(self, ready_timeout_s: float) -> None:
         self.stopped = False
         self._lines = queue.Queue()
         self._stderr = tempfile.TemporaryFile("w+", encoding="utf-8")  # noqa: SIM115 - lives as long as the host
