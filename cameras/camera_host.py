@@ -22,6 +22,7 @@ import dataclasses
 import signal
 import sys
 import threading
+import time
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -32,7 +33,7 @@ from cameras.booth_config import HOST_NAME, load_booth_config
 from cameras.camera_host_devices import DeviceHost
 from cameras.camera_host_playback import PlaybackPublisher, Position, PositionFrames, PositionLibrary
 from cameras.camera_host_server import DdsCameraServer, ServedFrame, pyrealdds
-from cameras.dds import DdsError, check_domain, serving_host_name
+from cameras.dds import DEVICE_INFO_TOPIC, DdsError, check_domain, serving_host_name
 from cameras.errors import CameraError, RecordingError
 from cameras.interface import StreamProfile, capture_settings
 from cameras.isolation import IsolatedPool
@@ -43,6 +44,11 @@ MIN_FPS = 1
 MAX_FPS = 300  # the fastest D4xx depth mode
 # 12 devices broadcast at once from one process were discovered as 11; spaced broadcasts all were
 BROADCAST_SPACING_S = 0.25
+# pyrealdds sends every device-info of a host when its broadcast writer matches a new client, and each device's
+# own writer may not have matched that client yet: its volatile message is then lost and the client never lists
+# the camera (1 camera in about 8 service starts on 4 loopback hosts, missing for minutes). Re-sending every
+# device-info this often bounds that to a few seconds; a client that knows a device ignores its repeat.
+REBROADCAST_PERIOD_S = 3.0
 # reader processes: each costs a Python with librealsense (2-4 s of CPU to start); one reads a position of
 # a few cameras in about a second, two pay off from a PC's worth of cameras up (several hosts start at once)
 READ_WORKERS_MAX = 2
@@ -92,6 +98,36 @@ class Participant:
             self.handle.init(self.domain, f"booth camera-host {role} @{host_name or serving_host_name()}")
         except RuntimeError as error:
             raise DdsError(f"DDS domain {self.domain}: cannot join: {error}") from error
+        self._device_info = dds.message.flexible.create_topic(self.handle, DEVICE_INFO_TOPIC)
+
+    def rebroadcast(self) -> None:
+        """Send every device-info broadcast on this participant again (see ``REBROADCAST_PERIOD_S``).
+
+        pyrealdds offers no call for it; its broadcaster re-sends when a reader of the device-info topic
+        joins, so a reader of this participant's own joins and leaves."""
+        reader = pyrealdds().topic_reader(self._device_info)
+        reader.run(pyrealdds().topic_reader.qos())
+        reader.stop()
+
+
+class Rebroadcaster:
+    """Calls :meth:`Participant.rebroadcast` every ``REBROADCAST_PERIOD_S`` from :meth:`due` checks."""
+
+    def __init__(self, participant: Participant, output: HostOutput, period_s: float = REBROADCAST_PERIOD_S) -> None:
+        self._participant = participant
+        self._output = output
+        self._period_s = period_s
+        self._last = time.monotonic()
+
+    def due(self) -> None:
+        """Rebroadcast if the period has passed since the last one; a failure is reported, never raised."""
+        if time.monotonic() - self._last < self._period_s:
+            return
+        self._last = time.monotonic()
+        try:
+            self._participant.rebroadcast()
+        except RuntimeError as error:
+            self._output.warn(f"re-sending the cameras' device-info failed: {error}")
 
 
 def broadcast_all(servers: Iterable[DdsCameraServer]) -> None:
@@ -159,6 +195,7 @@ class PlaybackHost:
         self.host_name = host_name
         self.library = PositionLibrary(self.recordings, chosen, self.fps, pool)
         self.servers: dict[str, DdsCameraServer] = {}
+        self.participant: Participant | None = None
         self.publisher: PlaybackPublisher | None = None
         self._switch_lock = threading.Lock()
 
@@ -176,7 +213,7 @@ class PlaybackHost:
         first = self.library.names[0]
         position = self.library.get(first)
         participant = Participant(self.domain, "playback", self.host_name)
-        self._participant = participant  # the servers live on it
+        self.participant = participant  # the servers live on it
         self.servers = {serial: DdsCameraServer(participant.handle, camera, self.host_name)
                         for serial, camera in cameras.items()}
         self._warn_slow_images()
@@ -249,9 +286,12 @@ def run_playback_host(root: Path, serials: Sequence[str] | None = None, domain: 
         reader = threading.Thread(target=_read_commands, args=(commands, handle, stop.event),
                                   name="camera-host-commands", daemon=True)
         reader.start()
+        assert host.participant is not None
+        rebroadcaster = Rebroadcaster(host.participant, output)
         while not stop.event.wait(0.5):
             if host.publisher is not None and host.publisher.error is not None:
                 raise CameraError(f"the publishing loop stopped: {host.publisher.error!r}")
+            rebroadcaster.due()
         if failure:
             raise failure[0]
         return 0
@@ -293,7 +333,9 @@ def run_device_host(serials: Sequence[str] | None = None, domain: int = DEFAULT_
         supervisor = threading.Thread(target=host.supervise, args=(stop.event,), name="camera-host-supervisor",
                                       daemon=True)
         supervisor.start()
-        stop.event.wait()
+        rebroadcaster = Rebroadcaster(participant, output)
+        while not stop.event.wait(0.5):
+            rebroadcaster.due()
         supervisor.join(timeout=5)
         return 0
     finally:

@@ -30,6 +30,7 @@ REPLY_TIMEOUT_MS = 10_000
 DISCOVERY_TIMEOUT_S = 10.0  # a device is listed about 3 s after its broadcast (measured on loopback)
 DISCOVERY_POLL_S = 0.1
 TOPIC_PREFIX = "realsense"
+DEVICE_INFO_TOPIC = f"{TOPIC_PREFIX}/device-info"  # librealsense's discovery topic: one device-info per served device
 CONNECTION_TYPE = "DDS"  # what `camera_info.connection_type` says for a device found over DDS
 DEVICE_INFO_HOST_KEY = "host"  # our addition to the device-info message: the machine serving the device
 

@@ -52,12 +52,13 @@ LOSS_AFTER_S = 0.1  # after the capture request: the host goes while the capture
 DEADLINE_S = 90.0
 SERVER_START_S = 120.0
 CUBE_PLACED_S = 0.3  # between a host serving the next position and the capture (the operator's click)
-SESSION = ("h01-c1", "h02-c1", "h03-c1", "h04-c1")  # one capture per height: every row linked, half the reading
+SESSION = ("h01-c1", "h01-c2", "h02-c1", "h02-c2", "h03-c1", "h03-c2", "h04-c1", "h04-c2")  # the whole set
 # The live session's bursts hold FRAMES copies of each served frame where the recordings hold one, and
 # feature extraction samples its points from them, so the two solutions differ: by 0.3 mm with all 8
-# positions, by up to 1.8 mm / 0.09 deg with these 4 (measured), within what 4 positions pin down (the
-# worst camera is 2.5-3 mm from the truth either way). Against ground truth they must be as accurate.
-ACCURACY_SLACK_MM, ACCURACY_SLACK_DEG = 0.6, 0.03  # measured: +0.04 and +0.24 mm, -0.016 and -0.002 deg
+# positions; with 4 (one per height) by up to 1.8 mm / 0.09 deg, and the live solution's error against
+# the truth then varied run to run by more than this slack (+0.04, +0.24, +0.72 mm): 4 positions pin the
+# worst camera to 2.5-3 mm only. Against ground truth the two must be as accurate.
+ACCURACY_SLACK_MM, ACCURACY_SLACK_DEG = 0.6, 0.03
 POSE_MATCH_MM, POSE_MATCH_DEG = 5.0, 0.25  # every camera where the recordings put it (measured: 2.5-2.9 mm, 0.13 deg)
 
 
