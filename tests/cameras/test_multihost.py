@@ -242,7 +242,7 @@ def _capture_losing_a_host(booth: Booth, session: int, lose: Callable[[], None])
 
 def _positions(booth: Booth, session: int) -> list[str]:
     session_body = booth.api.get(f"/api/sessions/{session}", headers=booth.headers()).json()
-    return [position["position"] for position in session_body["positions"]]
+    return [position["name"] for position in session_body["positions"]]
 
 
 def _assert_failed_whole(booth: Booth, session: int, response: httpx.Response, host: str, cameras: list[str],
