@@ -27,24 +27,25 @@ height = 64
 width = 96
 height = 64
 """
-PIPELINE_WAIT_MS = 2000  # non-real-time playback delivers at once; a frameset not come by then is not coming
+FIRST_FRAMESET_WAIT_MS = 10_000  # non-real-time playback delivers at once; 10 s covers a loaded machine
 
 
-def pipeline_framesets(path: Path) -> int:
-    """How many framesets ``rs.pipeline`` playback gives of a file (run in a worker process)."""
+def pipeline_gives_a_frameset(path: Path) -> bool:
+    """Whether ``rs.pipeline`` playback gives a frameset with depth and colour of a file (run in a
+    worker process); the first one settles it, so no file is played to its end."""
     import pyrealsense2 as rs  # noqa: PLC0415 - the SDK only in the worker
 
     pipeline, config = rs.pipeline(), rs.config()
     config.enable_device_from_file(str(path), repeat_playback=False)
     profile = pipeline.start(config)
     profile.get_device().as_playback().set_real_time(False)
-    framesets = 0
     try:
         while True:
-            received, frames = pipeline.try_wait_for_frames(PIPELINE_WAIT_MS)
+            received, frames = pipeline.try_wait_for_frames(FIRST_FRAMESET_WAIT_MS)
             if not received:
-                return framesets
-            framesets += bool(frames.get_depth_frame()) and bool(frames.get_color_frame())
+                return False
+            if frames.get_depth_frame() and frames.get_color_frame():
+                return True
     finally:
         pipeline.stop()
 
@@ -71,8 +72,8 @@ def _empty(paths: list[Path]) -> list[Path]:
     """The files of ``paths`` that gave no frameset (or crashed the worker)."""
     if not paths:
         return []
-    framesets = map_isolated(pipeline_framesets, [(path,) for path in paths], 2)
-    return [path for path, count in zip(paths, framesets, strict=True) if not isinstance(count, int) or count == 0]
+    given = map_isolated(pipeline_gives_a_frameset, [(path,) for path in paths], 2)
+    return [path for path, answer in zip(paths, given, strict=True) if answer is not True]
 
 
 def test_the_reader_returns_exactly_the_burst(recordings: list[Path]) -> None:
