@@ -41,6 +41,7 @@ ROUTES: list[tuple[str, str, str, dict | None]] = [
     ("GET", f"/api/calibrations/{VERSION}/scan.ply", "operator", None),
     ("POST", f"/api/extrinsics/{VERSION}/activate", "operator", None),
     ("GET", "/api/cameras", "operator", None),
+    ("GET", "/api/doctor?window_s=1", "operator", None),
     ("GET", f"/api/cameras/{SERIAL}/preview", "operator", None),
     ("GET", "/api/sessions", "operator", None),
     ("POST", "/api/sessions", "operator", {"name": "matrix"}),
