@@ -595,7 +595,7 @@ class CameraServer:
             for item in list(waiting):
                 if item.collector.done.is_set() or now >= item.deadline_s:
                     waiting.remove(item)
-                    emit("result", item.serial, *self._outcome(item, frames))
+                    emit("result", item.serial, *self._outcome(item, frames, timing.frame_timeout_s))
             if waiting:
                 waiting[0].collector.done.wait(WAIT_STEP_S)
 
@@ -619,7 +619,8 @@ class CameraServer:
             return status.problem.error(serial)
         return None  # usable and idle: the manager starts it within a poll
 
-    def _outcome(self, item: _Collecting, frames: int) -> tuple[Recording | CameraDeviceError, BurstStats | None]:
+    def _outcome(self, item: _Collecting, frames: int,
+                 frame_timeout_s: float) -> tuple[Recording | CameraDeviceError, BurstStats | None]:
         with self._lock:
             stream = self._state.streams.get(item.serial)
         if stream is None:
@@ -631,12 +632,18 @@ class CameraServer:
             numbers = [frameset.depth_number for frameset in collected]
             gaps = sum(max(0, b - a - 1) for a, b in itertools.pairwise(numbers))
             return recording, BurstStats(gaps, stream.temperature_c, collected[-1].arrived_s)
-        return self._shortfall(stream, len(collected), frames), None
+        return self._shortfall(stream, len(collected), frames, frame_timeout_s), None
 
-    def _shortfall(self, stream: CameraStream, got: int, frames: int) -> CameraDeviceError:
+    def _shortfall(self, stream: CameraStream, got: int, frames: int, frame_timeout_s: float) -> CameraDeviceError:
         serial = stream.serial
         status = stream.status()
         counted = f"{got} of {frames} frames"
+        if status.problem is None and status.silent_s > frame_timeout_s and self._tracker.listed(serial):
+            # the camera fell silent: its health says so from now on (until a settled frameset),
+            # not "settling", and the monitor restarts it once it stays silent for stall_s
+            stream.fail(Problem(ProblemKind.STALLED, f"no frame for {status.silent_s:.1f} s during a capture",
+                                "its stream is restarted; replug it if this persists"))
+            status = stream.status()
         if not self._tracker.listed(serial):
             return CameraUnavailableError(serial, f"unplugged or disconnected during the capture ({counted})")
         if status.problem is not None:

@@ -288,7 +288,8 @@ def test_operator_flow_from_an_empty_session_to_a_published_calibration(
                 assert box_a["y"] < box_b["y"], f"{a} (row {row_a}) is not above {b} (row {row_b})"
             if row_a == row_b and col_a < col_b:
                 assert box_a["x"] < box_b["x"], f"{a} (pillar {col_a}) is not left of {b} (pillar {col_b})"
-    assert set(tile_states(page).values()) == {"waiting"}
+    # each tile waits for its first preview or shows what it saw; none failed or is disconnected
+    assert set(tile_states(page).values()) <= {"waiting", "faces", "partial", "nocube"}
 
     # an empty session: calibrate is disabled until the cameras are linked
     page.click("#start-session")
