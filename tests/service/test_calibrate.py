@@ -78,9 +78,15 @@ def test_calibmarker_export_holds_every_matrix_row_major(calibrated: tuple[Path,
 def test_merged_ply_and_compare(
     quick_set: Path, calibrated: tuple[Path, Path], tmp_path: Path, capsys: pytest.CaptureFixture
 ) -> None:
+    # two of the set's positions: every camera's cube at each, a fifth of the reading
+    recordings = tmp_path / "two-positions"
+    recordings.mkdir()
+    shutil.copy2(quick_set / "booth.toml", recordings / "booth.toml")
+    for position in sorted(p for p in quick_set.iterdir() if p.is_dir())[:2]:
+        shutil.copytree(position, recordings / position.name)
     ply = tmp_path / "cube.ply"
     assert (
-        main(["export", str(calibrated[0]), "--format", "ply", "--recordings", str(quick_set), "--out", str(ply)]) == 0
+        main(["export", str(calibrated[0]), "--format", "ply", "--recordings", str(recordings), "--out", str(ply)]) == 0
     )
     cloud = o3d.io.read_point_cloud(str(ply))
     assert len(cloud.points) > 1000 and cloud.has_colors()
@@ -94,7 +100,7 @@ def test_merged_ply_and_compare(
     other = tmp_path / "shifted.json"
     other.write_text(json.dumps(shifted))
     capsys.readouterr()
-    assert main(["compare", str(calibrated[0]), str(other), str(quick_set)]) == 0
+    assert main(["compare", str(calibrated[0]), str(other), str(recordings)]) == 0
     text = capsys.readouterr().out
     assert "Hausdorff 10.00 mm" in text and "Wasserstein 10.00 mm" in text
     assert "10.00" in text.splitlines()[1]
