@@ -264,16 +264,20 @@ def make_broken_set(quick: Path, root: Path) -> Path:
 
 @pytest.fixture(scope="session")
 def services(browser_tools: None, tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Service]]:
-    """Both services, started side by side (tokens are made while the virtual booth renders)."""
+    """The services, started side by side (tokens are made while the virtual booth renders). A
+    recorded booth hands out each capture once, so the downloads tests, which calibrate a version
+    of their own, get their own service on the same recordings."""
     base = tmp_path_factory.mktemp("browser")
-    main_data, broken_data = base / "main-data", base / "broken-data"
-    maker = TokenMaker({main_data: ("operator", "reader"), broken_data: ("operator",)})
+    main_data, broken_data, downloads_data = base / "main-data", base / "broken-data", base / "downloads-data"
+    maker = TokenMaker({main_data: ("operator", "reader"), broken_data: ("operator",),
+                        downloads_data: ("operator", "reader")})
     quick = make_quick_set(base / "quick")
     broken = make_broken_set(quick, base / "broken-set")
     tokens = maker.tokens()
     running = {
         "main": Service("main", quick, main_data, tokens[main_data], env={"BOOTH_AUTO_PUBLISH": "false"}),
         "broken": Service("broken", broken, broken_data, tokens[broken_data]),
+        "downloads": Service("downloads", quick, downloads_data, tokens[downloads_data]),
     }
     try:
         for service in running.values():
@@ -289,6 +293,11 @@ def services(browser_tools: None, tmp_path_factory: pytest.TempPathFactory) -> I
 @pytest.fixture(scope="session")
 def main_service(services: dict[str, Service]) -> Service:
     return services["main"]
+
+
+@pytest.fixture(scope="session")
+def downloads_service(services: dict[str, Service]) -> Service:
+    return services["downloads"]
 
 
 @pytest.fixture(scope="session")

@@ -45,7 +45,7 @@ def post(service: Service, path: str, body: dict | None = None) -> tuple[int, by
 
 
 def a_version(service: Service) -> int:
-    """The main service's newest version, calibrating one (paper method) from a new session if there is none."""
+    """The service's newest version, calibrating one (paper method) from a new session if there is none."""
     history = service.json("/api/extrinsics/history", "reader")["data"]
     if history:
         return history[0]["version"]
@@ -66,8 +66,8 @@ def a_version(service: Service) -> int:
 
 
 @pytest.fixture(scope="module")
-def version(main_service: Service) -> int:
-    return a_version(main_service)
+def version(downloads_service: Service) -> int:
+    return a_version(downloads_service)
 
 
 def watch_requests(page: Page) -> list[Request]:
@@ -77,10 +77,10 @@ def watch_requests(page: Page) -> list[Request]:
 
 
 def test_a_reader_downloads_the_open3d_export_with_the_token_in_a_header_only(
-    main_service: Service, page: Page, page_log: PageLog, version: int, tmp_path: Path
+    downloads_service: Service, page: Page, page_log: PageLog, version: int, tmp_path: Path
 ) -> None:
     requests = watch_requests(page)
-    sign_in(page, main_service, "reader", "#history")
+    sign_in(page, downloads_service, "reader", "#history")
     section = page.locator("#downloads")
     expect(section).to_be_visible()
     expect(section.locator("[data-download='ply']")).to_have_count(0)  # captures are operators' only
@@ -98,17 +98,17 @@ def test_a_reader_downloads_the_open3d_export_with_the_token_in_a_header_only(
     assert len(manifest["cameras"]) == CAMERAS
     assert sum(name.endswith(".depth_correction.npy") for name in names) == CAMERAS
     export = [r for r in requests if r.url.endswith(f"/api/extrinsics/{version}/open3d")]
-    assert export and export[0].headers.get("authorization") == f"Bearer {main_service.tokens['reader']}"
-    token = main_service.tokens["reader"]
+    assert export and export[0].headers.get("authorization") == f"Bearer {downloads_service.tokens['reader']}"
+    token = downloads_service.tokens["reader"]
     assert not [r.url for r in requests if token in r.url], "a token appeared in a URL"
     expect(page.locator("#history-message")).to_contain_text(saved.name)
     assert not page_log.noise()
 
 
 def test_an_operator_downloads_a_scan_that_is_never_cached(
-    main_service: Service, page: Page, page_log: PageLog, version: int, tmp_path: Path
+    downloads_service: Service, page: Page, page_log: PageLog, version: int, tmp_path: Path
 ) -> None:
-    sign_in(page, main_service, "operator", "#history")
+    sign_in(page, downloads_service, "operator", "#history")
     page.select_option("#downloads-version", str(version))
     with page.expect_response(lambda r: "/scan.ply" in r.url, timeout=DOWNLOAD_TIMEOUT_MS) as answer, \
             page.expect_download(timeout=DOWNLOAD_TIMEOUT_MS) as download:

@@ -214,9 +214,9 @@ def canvas_drawn(page: Page, selector: str) -> int:
     }""")
 
 
-def cloud_colours(page: Page, selector: str) -> int:
-    """How many of the cloud's per-camera colours (the service's palette) a canvas shows."""
-    return page.eval_on_selector(selector, """async c => {
+def cloud_colours(page: Page, selector: str) -> set[str]:
+    """The cloud's per-camera colours (the service's palette, "r,g,b") a canvas shows."""
+    return set(page.eval_on_selector(selector, """async c => {
       const token = sessionStorage.getItem('booth.token');
       const version = document.querySelector('#result-title').textContent.match(/Version (\\d+)/)[1];
       const cloud = await (await fetch(`/api/calibrations/${version}/cloud`,
@@ -233,8 +233,8 @@ def cloud_colours(page: Page, selector: str) -> int:
         const key = `${data[i]},${data[i + 1]},${data[i + 2]}`;
         if (data[i + 3] === 255 && wanted.has(key)) seen.add(key);
       }
-      return seen.size;
-    }""")
+      return [...seen];
+    }"""))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -366,13 +366,19 @@ def test_operator_flow_from_an_empty_session_to_a_published_calibration(
     page.locator("#pose-view").scroll_into_view_if_needed()
     page.wait_for_timeout(300)
     assert canvas_drawn(page, "#pose-view") > 0, "the 3D view drew nothing"
-    assert cloud_colours(page, "#pose-view") >= CAMERAS, "the 3D view shows no cloud coloured per camera"
+    seen = cloud_colours(page, "#pose-view")
     expect(page.locator("#cloud-legend li")).to_have_count(CAMERAS)
     page.locator("#pose-view").focus()
     before = page.eval_on_selector("#pose-view", "c => c.toDataURL()")
     page.keyboard.press("ArrowLeft")
     page.wait_for_timeout(200)
     assert page.eval_on_selector("#pose-view", "c => c.toDataURL()") != before, "arrow keys did not orbit"
+    # every camera's colour, from one side or the other (from one, a camera's points can lie behind others')
+    for _ in range(3):
+        page.keyboard.press("ArrowLeft")
+    page.wait_for_timeout(200)
+    seen |= cloud_colours(page, "#pose-view")
+    assert len(seen) == CAMERAS, f"the 3D view shows {len(seen)} of the {CAMERAS} cameras' colours"
     save_element_screenshot(page.locator("#pose-view"), "pose-view")
     page.evaluate("window.scrollTo(0, 0)")
     save_screenshot(page, "result", readme=True)
