@@ -333,9 +333,10 @@ def run_device_host(serials: Sequence[str] | None = None, domain: int = DEFAULT_
         supervisor = threading.Thread(target=host.supervise, args=(stop.event,), name="camera-host-supervisor",
                                       daemon=True)
         supervisor.start()
-        rebroadcaster = Rebroadcaster(participant, output)
+        # No periodic re-send here: this host's cameras come and go (unplugged, a relay's upstream gone),
+        # and pyrealdds' broadcaster re-announced a camera it had just disconnected (relay test).
         while not stop.event.wait(0.5):
-            rebroadcaster.due()
+            pass
         supervisor.join(timeout=5)
         return 0
     finally:

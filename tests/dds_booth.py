@@ -20,8 +20,6 @@ Hosts are ended (SIGCONT, SIGTERM, then SIGKILL) when the ``with`` block ends, h
 from __future__ import annotations
 
 import fcntl
-import multiprocessing
-import multiprocessing.queues
 import os
 import queue
 import random
@@ -90,47 +88,6 @@ def free_domain() -> int:
             _held_domains[domain] = descriptor
             return domain
     raise RuntimeError(f"no free DDS domain in {TEST_DOMAINS.start}-{TEST_DOMAINS.stop - 1} on this machine")
-
-
-def _count_device_info(domain: int, serials: list[str], repeats: int, timeout_s: float,
-                       replies: multiprocessing.queues.Queue) -> None:
-    from cameras.camera_host_server import pyrealdds  # noqa: PLC0415 - the SDK in the spawned process only
-    from cameras.dds import DEVICE_INFO_TOPIC  # noqa: PLC0415
-
-    dds = pyrealdds()
-    participant = dds.participant()
-    participant.init(domain, "booth-tests-device-info")
-    reader = dds.topic_reader(dds.message.flexible.create_topic(participant, DEVICE_INFO_TOPIC))
-    seen: list[str] = []
-
-    def on_data(*_: object) -> None:
-        while (message := dds.message.flexible.take_next(reader)).is_valid():
-            seen.append(str(message.json_data().get("serial")))
-
-    reader.on_data_available(on_data)
-    reader.run(dds.topic_reader.qos())
-    deadline = time.monotonic() + timeout_s
-    while not all(seen.count(serial) >= repeats for serial in serials) and time.monotonic() < deadline:
-        time.sleep(0.2)
-    reader.stop()
-    replies.put(list(seen))
-
-
-def device_info_messages(domain: int, serials: Sequence[str], repeats: int = 1, timeout_s: float = 60.0) -> list[str]:
-    """The serials of the device-info messages a new reader on ``domain`` receives until each of ``serials``
-    came ``repeats`` times (or ``timeout_s`` passed), in order. The reader runs in a spawned process: beside a
-    librealsense context on the same domain, a second participant of one process received nothing."""
-    context = multiprocessing.get_context("spawn")
-    replies = context.Queue()
-    process = context.Process(target=_count_device_info, args=(domain, list(serials), repeats, timeout_s, replies))
-    process.start()
-    try:
-        return replies.get(timeout=timeout_s + READY_TIMEOUT_S)
-    finally:
-        process.join(STOP_TIMEOUT_S)
-        if process.is_alive():
-            process.kill()
-            process.join()
 
 
 class HostError(RuntimeError):

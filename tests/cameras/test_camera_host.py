@@ -34,7 +34,7 @@ from cameras.recording import Recording
 from cameras.recording_set import open_recording_set
 from cameras.synth import synthesize
 from service.cli import main
-from tests.dds_booth import HostError, HostProcess, camera_hosts, device_info_messages, domain_in_use, free_domain
+from tests.dds_booth import HostError, HostProcess, camera_hosts, domain_in_use, free_domain
 
 SEED = 5
 FPS = 15
@@ -398,14 +398,6 @@ def _wait_listed(context: Any, serials: list[str], listed: bool) -> None:
             return
         assert time.monotonic() < deadline, f"cameras {serials} {'never listed' if listed else 'still listed'}"
         time.sleep(0.2)
-
-
-def test_every_device_info_is_sent_again_for_a_client_that_missed_it(devices: dict[str, Any], domain: int) -> None:
-    """A host re-sends its device-info: the one a client's reader missed while it joined (pyrealdds' race,
-    see ``REBROADCAST_PERIOD_S``) reaches it a few seconds later, and the camera is listed."""
-    seen = device_info_messages(domain, list(devices), repeats=2, timeout_s=60.0)
-
-    assert all(seen.count(serial) >= 2 for serial in devices), f"device-info messages seen: {seen}"
 
 
 def test_a_device_host_names_the_cameras_it_cannot_find(capsys: pytest.CaptureFixture[str]) -> None:
