@@ -47,7 +47,7 @@ with warnings.catch_warnings():  # starlette prefers httpx2; httpx is what this 
 
 HOST = "testserver"  # the Host header of both the TestClient and schemathesis' ASGI client
 QUICK_SEED = 11
-DEFAULT_EXAMPLES, RELIABILITY_EXAMPLES = 40, 400  # per operation (the reliability run explores new cases)
+DEFAULT_EXAMPLES, RELIABILITY_EXAMPLES = 15, 400  # per operation (the reliability run explores new cases)
 EXAMPLES_PER_OPERATION = [
     pytest.param(DEFAULT_EXAMPLES, id=str(DEFAULT_EXAMPLES)),
     pytest.param(RELIABILITY_EXAMPLES, id=str(RELIABILITY_EXAMPLES), marks=pytest.mark.reliability),

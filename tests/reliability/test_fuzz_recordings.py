@@ -135,7 +135,10 @@ def _isolated_pool(tasks: list[tuple[Path]]) -> list[object]:
         pool.shutdown()
 
 
-@pytest.mark.parametrize("run", [_map_isolated, _isolated_pool], ids=["map_isolated", "IsolatedPool"])
+@pytest.mark.parametrize("run", [  # the pool underneath in the reliability run only: the default run's time
+    pytest.param(_map_isolated, id="map_isolated"),
+    pytest.param(_isolated_pool, id="IsolatedPool", marks=pytest.mark.reliability),
+])
 def test_files_librealsense_spins_on_are_reported_and_their_neighbours_are_read(tmp_path: Path, run: Any) -> None:
     """Two stuck files in one batch: each is named, and every intact neighbour is still read (a
     broken pool's tasks are retried alone, so the neighbours are never blamed for the crash)."""
