@@ -17,9 +17,11 @@ from cameras.synth import synthesize
 from tests.conftest import make_recording
 
 SEED = 5
-# the quick booth's protocol and its one-frame bursts, at a small image size so 2 x 96 files render fast
+# the quick booth's one-frame bursts, one capture per height, at a small image size so 2 x 48 files render fast
 SCENARIO = """base = "quick"
 name = "pipeline-playback"
+[cube]
+captures_per_height = 1
 [depth]
 width = 96
 height = 64
@@ -60,10 +62,10 @@ def recordings(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPath
 
 
 def test_every_recording_gives_a_frameset_through_rs_pipeline(recordings: list[Path]) -> None:
-    assert len(recordings) == 96
+    assert len(recordings) == 48
     empty = _empty(recordings)
     # The SDK's playback crashes about once in 750 files and, rarely, drops every frameset of one
-    # run (seen once in 192 on CI); a user's script that tries again gets the file's frames.
+    # run (seen once in 192 files on CI); a user's script that tries again gets the file's frames.
     empty = _empty(empty)
     assert empty == [], f"{len(empty)} of {len(recordings)} files give no frameset twice: {[p.name for p in empty]}"
 

@@ -75,7 +75,7 @@ PHASE_WAIT_S = 120.0  # bounded wait for the child to reach the phase to kill it
 ZYGOTE_WAIT_S = 120.0  # bounded wait for the zygote's answers (start-up renders the booth once)
 POLL_S = 0.0005  # how often the parent looks at the child's phase (publishing takes milliseconds)
 SETTLE_S = 30.0  # bounded wait for the killed group's processes to disappear
-DEFAULT_KILLS, DEFAULT_REAL_CALIBRATIONS = 12, 1
+DEFAULT_KILLS, DEFAULT_REAL_CALIBRATIONS = 7, 1  # each phase once
 RELIABILITY_KILLS, RELIABILITY_REAL_CALIBRATIONS = 210, 6
 THREADS_ENV = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1"}  # a zygote forks: keep it single-threaded
 

@@ -15,9 +15,9 @@ from calibration.metrics import ground_truth_errors
 from cameras.bag_writer import write_bag
 from cameras.playback import read_recording
 from cameras.recording_set import load_ground_truth
-from cameras.synth import synthesize
 from service.cli import main
 from service.extrinsics_document import load_extrinsics
+from tests.service.test_api import quick_recordings
 
 # the paper-method baseline bounds (issue 3) on the quick booth
 MAX_ROTATION_DEG = 1.0
@@ -26,9 +26,7 @@ MAX_TRANSLATION_MM = 15.0
 
 @pytest.fixture(scope="module")
 def quick_set(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    out = tmp_path_factory.mktemp("quick") / "recordings"
-    synthesize(out, scenario="quick", seed=11)
-    return out
+    return quick_recordings(tmp_path_factory)  # seed 11, rendered once per session (read only here)
 
 
 @pytest.fixture(scope="module")

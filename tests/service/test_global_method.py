@@ -13,11 +13,11 @@ from calibration.metrics import ground_truth_errors
 from calibration.result import RejectedPlane
 from calibration.uncertainty import UNCHECKED, VERDICTS
 from cameras.recording_set import load_ground_truth
-from cameras.synth import synthesize
 from service.cli import main
 from service.extrinsics_document import document_from_result, load_extrinsics
 from service.pipeline import DEFAULT_METHOD, CalibrationRun, run_calibration
 from service.report import write_report
+from tests.service.test_api import quick_recordings
 
 # Quick booth (8 positions, 424x240, one frame): the paper's method ends near 0.23 deg / 5.5 mm,
 # the global method near 0.11 deg / 2.5 mm; the bounds leave room for noise, not for regressions.
@@ -33,9 +33,7 @@ MAX_HEIGHT_ERROR_MM = 4.0
 
 @pytest.fixture(scope="module")
 def quick_set(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    out = tmp_path_factory.mktemp("quick") / "recordings"
-    synthesize(out, scenario="quick", seed=11)
-    return out
+    return quick_recordings(tmp_path_factory)  # seed 11, rendered once per session (read only here)
 
 
 @pytest.fixture(scope="module")
