@@ -4,7 +4,9 @@ Every record carries ``timestamp`` (UTC, ISO 8601), ``level``, ``logger`` and ``
 fields that say what it is about when the code logging it knows: ``job_id`` (set for everything a
 job's process logs, and passed by the worker), ``serial`` (a camera: captures, camera-process
 restarts, resets), ``session_id``, ``position``, ``slot`` (a nightly run). Code that logs about a
-camera passes ``extra={"serial": serial}``; those attributes become JSON fields. The access log
+camera passes ``extra={"serial": serial}`` or starts its message "camera %s: " with the serial (the
+camera layer's convention, in the camera process too: its records are relayed with their serial);
+those attributes become JSON fields. The access log
 never holds a preview request (previews show the inside of the booth), and nothing logs images.
 """
 
@@ -19,6 +21,8 @@ from enum import StrEnum
 from typing import Any
 
 from pythonjsonlogger.core import RESERVED_ATTRS
+
+from cameras.live.server import record_serial
 
 PREVIEW_PATH_MARK = "/preview"  # the access-log path of GET /api/cameras/{serial}/preview
 JOB_ID: ContextVar[int | None] = ContextVar("job_id", default=None)
@@ -35,6 +39,15 @@ class PreviewAccessFilter(logging.Filter):
 
     def filter(self, record: logging.LogRecord) -> bool:
         return not any(isinstance(arg, str) and PREVIEW_PATH_MARK in arg for arg in (record.args or ()))
+
+
+class CameraSerialFilter(logging.Filter):
+    """Gives a camera-layer record about one camera ("camera %s: ...") that camera as ``serial``."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        if getattr(record, "serial", None) is None and (serial := record_serial(record)) is not None:
+            record.serial = serial
+        return True
 
 
 class JobContextFilter(logging.Filter):
@@ -75,9 +88,10 @@ def log_config(log_format: LogFormat | str = LogFormat.JSON, level: str = "INFO"
         "version": 1,
         "disable_existing_loggers": False,
         "formatters": {"service": formatter},
-        "filters": {"job": {"()": JobContextFilter}, "no_previews": {"()": PreviewAccessFilter}},
+        "filters": {"job": {"()": JobContextFilter}, "camera": {"()": CameraSerialFilter},
+                    "no_previews": {"()": PreviewAccessFilter}},
         "handlers": {
-            "default": {"class": "logging.StreamHandler", "formatter": "service", "filters": ["job"],
+            "default": {"class": "logging.StreamHandler", "formatter": "service", "filters": ["job", "camera"],
                         "stream": "ext://sys.stderr"},
             "access": {"class": "logging.StreamHandler", "formatter": "service", "filters": ["no_previews"],
                        "stream": "ext://sys.stderr"},

@@ -710,13 +710,23 @@ class _PipeLogHandler(logging.Handler):
 
     def emit(self, record: logging.LogRecord) -> None:
         with contextlib.suppress(OSError, ValueError):  # the API process went away
-            self._send((0, LOG, record.levelno, record.name, record.getMessage()))
+            self._send((0, LOG, record.levelno, record.name, record.getMessage(), record_serial(record)))
+
+
+def record_serial(record: logging.LogRecord) -> str | None:
+    """The camera a camera-layer record is about: its ``serial`` extra, else the serial its
+    "camera %s: ..." message names (every camera-layer message about a camera starts so)."""
+    serial = getattr(record, "serial", None)
+    if serial is None and isinstance(record.msg, str) and record.msg.startswith("camera %s"):
+        args = record.args if isinstance(record.args, tuple) else ()
+        serial = args[0] if args and isinstance(args[0], str) else None
+    return serial
 
 
 def serve(connection: Connection, rs_loader: Callable[[], Any], context_json: str | None = None) -> None:
     """The camera process's loop: ``(id, op, args)`` requests in, each answered in its own thread;
     ``(id, "event", kind, serial, payload, stats)`` progress and one ``(id, "done", value)`` or
-    ``(id, "failed", error)`` out, plus ``(0, "log", level, logger, message)`` records."""
+    ``(id, "failed", error)`` out, plus ``(0, "log", level, logger, message, serial)`` records."""
     send_lock = threading.Lock()
 
     def send(message: tuple[Any, ...]) -> None:

@@ -214,7 +214,7 @@ class Supervisor:
                 process.join(self._timing.kill_grace_s)
                 return ("failed", f"the camera process died while starting (exit code {process.exitcode})")
             if kind == LOG:
-                _relay(*payload)
+                relay_record(*payload)
                 continue
             return (kind, *payload)
 
@@ -232,7 +232,7 @@ class Supervisor:
                     self._down(generation, f"the camera process crashed{where} (exit code {process.exitcode})")
                 return
             if kind == LOG:
-                _relay(*payload)
+                relay_record(*payload)
                 continue
             if kind == START_NOTICE:
                 self._starting = payload[0]
@@ -270,8 +270,9 @@ class Supervisor:
                 process.join(self._timing.kill_grace_s)
 
 
-def _relay(level: int, name: str, message: str) -> None:
-    logging.getLogger(name).log(level, message)
+def relay_record(level: int, name: str, message: str, serial: str | None = None) -> None:
+    """Log a camera-process record in this process, with the camera it is about as ``serial``."""
+    logging.getLogger(name).log(level, message, extra={} if serial is None else {"serial": serial})
 
 
 class Watchdog:

@@ -20,6 +20,8 @@ from pathlib import Path
 import pytest
 from prometheus_client.parser import text_string_to_metric_families
 
+from cameras.live.server import record_serial
+from cameras.live.supervisor import relay_record
 from cameras.virtual_backend import VirtualBackend
 from service import logs, systemd
 from service.app import create_app
@@ -313,7 +315,8 @@ def test_json_logs_carry_the_job_and_the_camera_and_never_a_preview(capfd: pytes
         camera_log = logging.getLogger("cameras.live")
         with logs.job_context(42):
             logging.getLogger("service.pipeline").info("refining %d cameras", 12)
-        camera_log.warning("camera %s: hardware reset", "213622070102", extra={"serial": "213622070102"})
+        camera_log.warning("camera %s: hardware reset", "213622070102")  # the camera layer's convention
+        relay_record(logging.WARNING, "cameras.live.server", "camera 213622070103: restarted", "213622070103")
         access = logging.getLogger("uvicorn.access")
         access.info('%s - "%s %s HTTP/%s" %d', "127.0.0.1:5000", "GET", "/api/cameras/213622070102/preview",
                     "1.1", 200)
@@ -324,10 +327,11 @@ def test_json_logs_carry_the_job_and_the_camera_and_never_a_preview(capfd: pytes
     records = [json.loads(line) for line in capfd.readouterr().err.splitlines()]
 
     assert [record["message"] for record in records] == [
-        "refining 12 cameras", "camera 213622070102: hardware reset",
+        "refining 12 cameras", "camera 213622070102: hardware reset", "camera 213622070103: restarted",
         '127.0.0.1:5000 - "GET /api/extrinsics HTTP/1.1" 200']
     assert records[0]["job_id"] == 42 and records[0]["logger"] == "service.pipeline"
     assert records[1]["serial"] == "213622070102" and records[1]["level"] == "WARNING"
+    assert records[2]["serial"] == "213622070103" and records[2]["logger"] == "cameras.live.server"
     assert "job_id" not in records[1]  # outside the job's context
 
 
@@ -388,3 +392,11 @@ def test_docs_are_served_from_the_package_with_no_address_outside_it(running: Ru
         assert asset in page.text and running.client.get(asset).status_code == 200
     assert '"validatorUrl": null' in page.text
     assert running.client.get("/redoc").status_code == 404  # ReDoc would need a CDN
+
+
+def test_a_camera_layer_record_names_the_camera_its_message_is_about() -> None:
+    def record(message: str, *args: object) -> logging.LogRecord:
+        return logging.LogRecord("cameras.live.streams", logging.WARNING, __file__, 1, message, args, None)
+
+    assert record_serial(record("camera %s: no frame for %.1f s", "213622070104", 5.2)) == "213622070104"
+    assert record_serial(record("captured %d of %d cameras", 12, 12)) is None
