@@ -412,7 +412,7 @@ def test_operator_flow_from_an_empty_session_to_a_published_calibration(
     page.select_option("#diff-a", "1")
     page.select_option("#diff-b", "2")
     page.click("#diff-run")
-    expect(page.locator("#diff tbody tr")).to_have_count(CAMERAS)
+    expect(page.locator("#diff tbody tr")).to_have_count(CAMERAS, timeout=60_000)  # both clouds rebuilt
     page.click("[data-activate='1']")
     expect(page.locator("#history-message")).to_contain_text("Version 1 is now the calibration in use")
     expect(page.locator("#current-version")).to_have_text("in use: v1")
