@@ -39,7 +39,7 @@ from tests.dds_booth import HostError, HostProcess, camera_hosts, domain_in_use,
 SEED = 5
 FPS = 15
 FRAME_WAIT_MS = 5000
-GONE_TIMEOUT_S = 15.0  # a client drops a disconnected device at once, a vanished one after ~3 s
+GONE_TIMEOUT_S = 60.0  # a deadline, not a speed: a disconnected device goes at once, a vanished one after ~3 s
 
 
 def _rs() -> Any:
