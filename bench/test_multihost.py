@@ -5,10 +5,11 @@ pillar (three cameras each), serve the quick virtual booth (12 cameras, 424 x 24
 capture) over DDS to the service on a real HTTP port. Figures:
 
 - request to answer of each capture of a whole session (8 positions; before each the hosts switch to it and
-  the capture is posted CUBE_PLACED_S later; the service's whole capture: the burst, the stillness check,
-  durable writes and every camera's cube extraction kept for the calibration): target <= 3 s, from the
-  second capture on (the first also starts the extraction workers); then the session is calibrated and
-  published, so that "the extrinsics are served throughout" below means something;
+  the capture is posted CUBE_PLACED_S later; the burst, the stillness check and the durable writes):
+  target <= 3 s; and request to the end of its cube check (every camera's extraction, kept for the
+  calibration, which the service runs after answering), from the second capture on (the first also
+  starts the extraction workers); then the session is calibrated and published, so that "the extrinsics
+  are served throughout" below means something;
 - a host stopped (SIGSTOP: a hung PC) and one killed (SIGKILL) 0.1 s into a capture: the capture's answer
   (503, the host and its cameras named, nothing kept) and the lost cameras shown not ready on
   ``GET /api/cameras``, both counted from the loss: target <= 10 s; the other hosts' cameras stay ready and
@@ -170,7 +171,7 @@ def test_multihost_targets(four_pcs: Booth) -> None:  # noqa: F811 - the fixture
     figures["all_ready_after_fixture_s"] = round(time.monotonic() - started, 2)
 
     session = booth.api.post("/api/sessions", json={"name": "bench"}, headers=booth.headers()).json()["id"]
-    captures_s, loads, frames_s, stillness_s = [], [], [], []
+    captures_s, checked_s, loads, frames_s, stillness_s = [], [], [], [], []
     backend = booth.app.state.context.backend
     for position in SESSION:
         booth.hosts.switch(position)
@@ -184,10 +185,14 @@ def test_multihost_targets(four_pcs: Booth) -> None:  # noqa: F811 - the fixture
         stillness_s.append(round(backend.last_capture_s["stillness"], 3))
         assert response.status_code == 201, response.text
         assert all(camera["ok"] for camera in response.json()["cameras"]), response.text
-        print(f"{position}: {captures_s[-1]:.2f} s (frames {frames_s[-1]:.2f} s, load {loads[-1]})", flush=True)
+        booth.app.state.context.desk.finish_check()
+        checked_s.append(round(time.monotonic() - asked, 3))
+        print(f"{position}: {captures_s[-1]:.2f} s, checked after {checked_s[-1]:.2f} s (frames {frames_s[-1]:.2f} s, "
+              f"load {loads[-1]})", flush=True)
     warm = captures_s[1:]  # the first capture also starts the service's extraction workers
     figures["capture_s"] = {"each": captures_s, "first": captures_s[0], "median_after_first": statistics.median(warm),
                             "max_after_first": max(warm), "frames_each": frames_s, "stillness_each": stillness_s,
+                            "checked_each": checked_s, "checked_median_after_first": statistics.median(checked_s[1:]),
                             "loads": loads, "target": CAPTURE_BUDGET_S}
 
     asked = time.monotonic()

@@ -26,7 +26,9 @@ A per-camera summary says how many frames were kept, the depth fill rate and whe
 found (the calibration's segmentation, the default) or seen with three faces (the calibration's
 whole feature extraction on the burst, ``SummaryLevel.FACES``, about 0.15 s per camera at 848 x 480;
 the service's level: its result is kept beside the recording, ``cameras.observation_cache``, and the
-calibration uses it instead of reading and extracting the recording again).
+calibration uses it instead of reading and extracting the recording again). With ``faces_later``
+the capture answers once its files are placed and hands that extraction to its caller
+(:class:`FaceCheck`, what the service runs after answering).
 """
 
 from __future__ import annotations
@@ -111,10 +113,37 @@ class CameraSummary:
     error: str | None = None
 
 
+@dataclass(frozen=True)
+class FaceCheck:
+    """The ``FACES`` summaries of a placed capture's written cameras: each burst as its file holds it,
+    by serial, with the file (in the placed position folder) and its depth-scale factor."""
+
+    bursts: dict[str, tuple[Recording, Path, float]]
+    params: FeatureParams
+    edge_m: float
+
+    def run(self, extractor: IsolatedPool | None = None) -> dict[str, CameraSummary]:
+        """Every burst's ``FACES`` summary by serial, its extraction kept beside its file.
+        ``extractor``: worker processes; without it the cameras are checked here, one after the other."""
+        tasks = [(recording, path, SummaryLevel.FACES, self.params, self.edge_m, scale)
+                 for recording, path, scale in self.bursts.values()]
+        results = ([_advisory_summary(*task) for task in tasks] if extractor is None
+                   else extractor.map(_advisory_summary, tasks))
+        summaries = {}
+        for (serial, (recording, path, _)), result in zip(self.bursts.items(), results, strict=True):
+            if not isinstance(result, CameraSummary):  # the worker crashed twice on it
+                result = CameraSummary(serial, path, len(recording.depth.images), depth_fill_rate(recording),
+                                       note=f"summary failed: {result!r}")
+            summaries[serial] = result
+        return summaries
+
+
 @dataclass(frozen=True, slots=True)
 class PositionCapture:
     """What one capture wrote: the session position (``h<NN>-c<K>``), what the backend served
-    (``source``), one summary per booth camera in booth order, and the time it took (s)."""
+    (``source``), one summary per booth camera in booth order, and the time it took (s).
+    ``faces_later``: the ``FACES`` summaries still to make, when the manager was asked to leave them
+    for after the capture."""
 
     session: Path
     position: str
@@ -122,6 +151,7 @@ class PositionCapture:
     source: str
     cameras: tuple[CameraSummary, ...]
     elapsed_s: float
+    faces_later: FaceCheck | None = None
 
     @property
     def written(self) -> tuple[str, ...]:
@@ -352,7 +382,9 @@ class CaptureManager:
     the free space the disk must keep beyond a capture's estimated size for the capture to start.
     ``extractor``: worker processes for the ``FACES`` summaries once the burst is written (both
     cores, no shared interpreter lock, and a crash there costs a summary, not the caller);
-    without it they run in this process, one camera after the other.
+    without it they run in this process, one camera after the other. ``faces_later``: a capture
+    answers once its files are placed and leaves its ``FACES`` summaries to its caller
+    (``PositionCapture.faces_later``): they take longer than the burst itself.
     """
 
     def __init__(
@@ -365,6 +397,7 @@ class CaptureManager:
         clock: Callable[[], float] = time.perf_counter,
         min_free_bytes: int = 0,
         extractor: IsolatedPool | None = None,
+        faces_later: bool = False,
     ) -> None:
         self._backend = register_backend(backend)
         self._session = Path(session)
@@ -374,6 +407,7 @@ class CaptureManager:
         self._clock = clock
         self._min_free_bytes = min_free_bytes
         self._extractor = extractor
+        self._faces_later = faces_later
 
     @property
     def session(self) -> Path:
@@ -400,9 +434,7 @@ class CaptureManager:
         try:
             staging.mkdir()
             summaries, failures, written = self._write_all(burst.results, staging, booth)
-            if self._summary == SummaryLevel.FACES:
-                summaries |= self._extract(written, booth)
-            if not any(summary.path is not None for summary in summaries.values()):
+            if not written:
                 shutil.rmtree(staging)  # nothing written: the position's name stays free for the retry
                 folder = self._session / next_position(self._session, height)
             else:
@@ -413,8 +445,16 @@ class CaptureManager:
                 raise self._storage_error(f"capture of height {height}: writing into {staging} failed: {error}") \
                     from error
             raise
+        check = None
+        if self._summary == SummaryLevel.FACES and written:
+            check = FaceCheck({serial: (recording, folder / path.name, booth.depth_scale.get(serial, 1.0))
+                               for serial, (recording, path) in written.items()}, self._params, booth.cube_edge_m)
+            if not self._faces_later:
+                summaries |= check.run(self._extractor)
+                check = None
         ordered = tuple(_moved(summaries[serial], folder) for serial in booth.serials)
-        result = PositionCapture(self._session, folder.name, height, burst.source, ordered, self._clock() - started)
+        result = PositionCapture(self._session, folder.name, height, burst.source, ordered, self._clock() - started,
+                                 check)
         if failures:
             raise CaptureError(
                 f"capture {folder.name} (height {height}): {len(failures)} of {len(booth.serials)} cameras failed",
@@ -479,28 +519,10 @@ class CaptureManager:
                 fail(serial, CameraDeviceError(serial, "the backend returned no result for this camera"))
         return summaries, failures, written
 
-    def _extract(self, written: dict[str, tuple[Recording, Path]], booth: BoothConfig) -> dict[str, CameraSummary]:
-        """The ``FACES`` summaries of the written bursts (each keeps its extraction beside its file)."""
-        tasks = [
-            (recording, path, SummaryLevel.FACES, self._params, booth.cube_edge_m, booth.depth_scale.get(serial, 1.0))
-            for serial, (recording, path) in written.items()
-        ]
-        if self._extractor is None:
-            results: list[object] = [_advisory_summary(*task) for task in tasks]
-        else:
-            results = self._extractor.map(_advisory_summary, tasks)
-        summaries = {}
-        for (serial, (recording, path)), result in zip(written.items(), results, strict=True):
-            if not isinstance(result, CameraSummary):  # the worker crashed twice on it
-                result = CameraSummary(serial, path, len(recording.depth.images), depth_fill_rate(recording),
-                                       note=f"summary failed: {result!r}")
-            summaries[serial] = result
-        return summaries
-
     def _store(self, serial: str, recording: Recording, folder: Path,
                booth: BoothConfig) -> tuple[CameraSummary, tuple[Recording, Path]]:
         """Write one camera's burst durably and summarise it (``FACES`` summaries come later, from
-        :meth:`_extract`); the summary and the burst as stored with its file. Raises
+        :class:`FaceCheck`); the summary and the burst as stored with its file. Raises
         CameraDeviceError if the write fails, CaptureStorageError if it ran out of space."""
         path = folder / f"{serial}.bag"
         if recording.serial != serial:

@@ -1,6 +1,6 @@
 """The capture desk: sessions and captures (one at a time, durable files, rows, events,
-idempotency), and camera previews (each camera's latest frame: a live camera's newest streamed
-one, which a capture never waits for)."""
+idempotency), each capture's cube check after its answer, and camera previews (each camera's
+latest frame: a live camera's newest streamed one, which a capture never waits for)."""
 
 from __future__ import annotations
 
@@ -11,7 +11,8 @@ import logging
 import sqlite3
 import threading
 import uuid
-from collections.abc import Iterator, Mapping
+from collections.abc import Callable, Iterator, Mapping
+from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -35,15 +36,17 @@ from service.errors import CaptureBusyError, CaptureFailedError, IdempotencyMism
 from service.exports import write_text_atomically
 from service.previews import Preview, PreviewChecks
 from service.simulated_booth import simulated_ground_truth
-from service.store import IdempotentRequest, NotFoundError, SessionRecord, Store
+from service.store import IdempotentRequest, NotFoundError, PositionRecord, SessionRecord, Store
 
 logger = logging.getLogger(__name__)
 INTERRUPTED_CAPTURE = "interrupted: the service stopped during this capture (found at start-up)"
+LOST_CHECK = "not checked: the service stopped before this camera's cube check (the calibration checks it)"
 EVENT_BATCH = 500  # events read per query when start-up looks for captures without an end
 
 
-def summary_dict(summary: CameraSummary, session_folder: Path) -> dict[str, Any]:
-    """A camera's capture summary as the API reports it (file relative to the session)."""
+def summary_dict(summary: CameraSummary, session_folder: Path, checking: bool = False) -> dict[str, Any]:
+    """A camera's capture summary as the API reports it (file relative to the session); ``checking``:
+    its cube check is still to come."""
     return {
         "serial": summary.serial,
         "ok": summary.error is None and summary.path is not None,
@@ -54,7 +57,16 @@ def summary_dict(summary: CameraSummary, session_folder: Path) -> dict[str, Any]
         "three_faces": summary.three_faces,
         "note": summary.note,
         "error": summary.error,
+        "checking": checking,
     }
+
+
+def checked_summary(camera: Mapping[str, Any], summary: CameraSummary | None) -> dict[str, Any]:
+    """A camera's recorded summary with its cube check's outcome (one that was not checked: unchanged)."""
+    if summary is None:
+        return dict(camera)
+    return {**camera, "cube_seen": summary.cube_seen, "three_faces": summary.three_faces, "note": summary.note,
+            "checking": False}
 
 
 def _request_hash(body: Mapping[str, Any]) -> str:
@@ -88,8 +100,12 @@ class CaptureDesk:
     Every capture that starts emits a ``capture`` event ``running`` and exactly one end event with
     the same ``capture_id``: ``done`` (recorded in the same transaction as the position) or
     ``failed`` with the error; one a crash cut off is ended by :meth:`recover` at start-up.
+    A capture answers once its files and rows are durable; its cube check (the calibration's feature
+    extraction on every camera, kept for the calibration) runs after, one capture at a time, and ends
+    in a ``capture_check`` event with the cameras' results, which the position's rows then hold
+    (until then each camera says ``checking``). The next capture waits for it.
     ``min_free_bytes`` is the free space a capture must leave on the data folder's disk;
-    ``extractor`` the worker processes that extract each capture's cube (kept for the calibration).
+    ``extractor`` the worker processes of the cube checks.
     """
 
     def __init__(self, store: Store, backend: CameraBackend, sessions_dir: Path, feature_params: FeatureParams,
@@ -101,6 +117,8 @@ class CaptureDesk:
         self.min_free_bytes = min_free_bytes
         self.extractor = extractor
         self._gate = CameraGate()
+        self._checks = ThreadPoolExecutor(max_workers=1, thread_name_prefix="cube-check")
+        self._check: Future[None] | None = None
         # each camera's newest cube check, in memory only (a check segments and fits the cube)
         self._previews = PreviewChecks(feature_params, backend.booth.cube_edge_m)
 
@@ -119,6 +137,7 @@ class CaptureDesk:
         session = self.store.session(session_id)
         folder = self.sessions_dir / session.folder
         with self._gate.capture(f"a capture of height {height} for session {session_id}"), self._previews.held():
+            self.finish_check()  # the last capture's check still writes into the session folder
             capture_id = uuid.uuid4().hex
             try:
                 self.store.add_event("capture", {"session_id": session_id, "height": height, "status": "running",
@@ -140,7 +159,8 @@ class CaptureDesk:
     def _record(self, session_id: int, folder: Path, height: int, capture_id: str,
                 request: IdempotentRequest | None) -> dict[str, Any]:
         result = self._capture(folder, height)
-        cameras = [summary_dict(summary, folder) for summary in result.cameras]
+        later = set(result.faces_later.bursts) if result.faces_later is not None else set()
+        cameras = [summary_dict(summary, folder, summary.serial in later) for summary in result.cameras]
         if not result.written:
             errors = "; ".join(f"{c['serial']}: {c['error']}" for c in cameras if c["error"])
             raise CaptureFailedError(f"capture of height {height}: no camera delivered frames ({errors})")
@@ -163,7 +183,32 @@ class CaptureDesk:
                                extra={**where, "serial": camera["serial"]})
         logger.info("captured %s for session %s: %d cameras written, %d failed, %.1f s", result.position, session_id,
                     len(result.written), len(result.failed), result.elapsed_s, extra=where)
+        if result.faces_later is not None:
+            check = result.faces_later
+            self._check = self._checks.submit(lambda: self._check_faces(session_id, result.position, capture_id,
+                                                                         cameras, check.run))
         return body
+
+    def finish_check(self) -> None:
+        """Wait until the last capture's cube check has ended (its results recorded, or its failure logged)."""
+        if self._check is not None:
+            self._check.result()
+
+    def _check_faces(self, session_id: int, position: str, capture_id: str, cameras: list[dict[str, Any]],
+                     run: Callable[[IsolatedPool | None], dict[str, CameraSummary]]) -> None:
+        """A capture's cube check: its cameras' results into the position's rows and a ``capture_check`` event."""
+        where = {"session_id": session_id, "position": position, "capture_id": capture_id}
+        try:
+            found = run(self.extractor)
+            checked = [checked_summary(camera, found.get(camera["serial"])) for camera in cameras]
+            self.store.update_captures(session_id, position, checked,
+                                       event={**where, "cameras": checked})
+        except Exception as error:  # the check only advises: the capture stays recorded, the calibration extracts
+            logger.warning("the cube check of %s for session %s failed: %s", position, session_id, error, extra=where)
+            return
+        seen = sum(bool(camera["three_faces"]) for camera in checked)
+        logger.info("checked %s for session %s: %d of %d cameras saw the cube's 3 faces", position, session_id,
+                    seen, len(checked), extra=where)
 
     def _database_full(self, height: int, error: sqlite3.Error, outcome: str) -> CaptureStorageError:
         return CaptureStorageError(f"capture of height {height}: the database {self.store.path} is full ({error}); "
@@ -171,7 +216,7 @@ class CaptureDesk:
 
     def _capture(self, folder: Path, height: int) -> PositionCapture:
         manager = CaptureManager(self.backend, folder, summary=SummaryLevel.FACES, feature_params=self.feature_params,
-                                 min_free_bytes=self.min_free_bytes, extractor=self.extractor)
+                                 min_free_bytes=self.min_free_bytes, faces_later=True)
         try:
             return manager.capture(height)
         except CaptureError as error:
@@ -189,8 +234,11 @@ class CaptureDesk:
         Returns the paths removed."""
         removed = []
         for session in self.store.sessions():
-            recorded = [position.name for position in self.store.positions(session.id)]
-            removed += recover_session(self.sessions_dir / session.folder, recorded)
+            positions = self.store.positions(session.id)
+            removed += recover_session(self.sessions_dir / session.folder, [position.name for position in positions])
+            for position in positions:
+                if any(camera.get("checking") for camera in position.cameras):
+                    self._end_lost_check(session.id, position)
         started: dict[str, dict[str, Any]] = {}
         ended: set[str] = set()
         after = 0
@@ -210,6 +258,13 @@ class CaptureDesk:
                                                  "status": "failed", "capture_id": capture_id,
                                                  "error": INTERRUPTED_CAPTURE})
         return removed
+
+    def _end_lost_check(self, session_id: int, position: PositionRecord) -> None:
+        """A cube check the service stopped before: the cameras say so (the calibration extracts them)."""
+        cameras = [{**camera, "checking": False, "note": LOST_CHECK} if camera.get("checking") else dict(camera)
+                   for camera in position.cameras]
+        self.store.update_captures(session_id, position.name, cameras,
+                                   event={"session_id": session_id, "position": position.name, "cameras": cameras})
 
     def capture_once(self, session_id: int, height: int, key: str | None) -> dict[str, Any]:
         """``capture`` honouring an Idempotency-Key: a repeat returns the first response."""
@@ -236,5 +291,6 @@ class CaptureDesk:
         return self._previews.preview(frame, wait=self.backend.name != "live")
 
     def close(self) -> None:
-        """Stop the background cube checks of previews."""
+        """Finish the running capture's cube check; stop the background cube checks of previews."""
+        self._checks.shutdown(wait=True)
         self._previews.close()

@@ -117,6 +117,8 @@ class CameraCapture(BaseModel):
     three_faces: bool | None = None
     note: str = ""
     error: str | None = None
+    checking: bool = Field(False, description="its cube check (cube_seen, three_faces, note) runs after the "
+                           "capture's answer: GET the session, or follow the `capture_check` event, for the result")
 
 
 class CaptureOut(BaseModel):

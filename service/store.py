@@ -453,6 +453,20 @@ class Store:
                 self.save_idempotent_response(request, HTTPStatus.CREATED, body, connection)
         return self.positions(session_id, name)[0]
 
+    def update_captures(self, session_id: int, name: str, cameras: list[dict[str, Any]],
+                        event: dict[str, Any]) -> None:
+        """Replace the per-camera summaries of a recorded position (a capture's cube check), with
+        ``event`` the ``capture_check`` event that says so, in one transaction. Raises NotFoundError
+        when the session has no such position."""
+        with self.transaction() as connection:
+            row = connection.execute("SELECT id FROM positions WHERE session_id = ? AND name = ?",
+                                     (session_id, name)).fetchone()
+            if row is None:
+                raise NotFoundError(f"session {session_id} has no position {name}")
+            connection.executemany("UPDATE captures SET summary = ? WHERE position_id = ? AND serial = ?",
+                                   [(json.dumps(c), row["id"], c["serial"]) for c in cameras])
+            self.add_event("capture_check", event, connection)
+
     def positions(self, session_id: int, name: str | None = None) -> list[PositionRecord]:
         rows = self._all(
             "SELECT * FROM positions WHERE session_id = ? AND (? IS NULL OR name = ?) ORDER BY name",

@@ -18,6 +18,7 @@ export const STATES = {
   partial: { symbol: "◐", text: "Sees part of the cube" },
   nocube: { symbol: "○", text: "No cube in view" },
   waiting: { symbol: "…", text: "No image yet" },
+  checking: { symbol: "…", text: "Checking the last capture" },
   disconnected: { symbol: "✕", text: "Disconnected" },
   error: { symbol: "!", text: "Error" },
 };
@@ -42,6 +43,7 @@ export function tileState({ health, capture, preview }) {
     return { kind: "nocube", reason: preview.note || "" };
   }
   if (capture && capture.ok) {
+    if (capture.checking) return { kind: "checking", reason: "its cube check runs after the capture" };
     if (capture.three_faces) return { kind: "faces", reason: "at the last capture" };
     if (capture.cube_seen) return { kind: "partial", reason: capture.note || "at the last capture" };
     return { kind: "nocube", reason: capture.note || "at the last capture" };

@@ -31,6 +31,7 @@ export class SessionPanel {
     this.method = "";
     this.timer = null;
     this.heights = null; // from the service when it says (GET /api/booth), else the paper's protocol
+    this.lastCapture = null; // the position this page captured last: its cube check's event updates the message
   }
 
   get canAct() {
@@ -106,12 +107,30 @@ export class SessionPanel {
     this.load();
   }
 
-  /** An event from /api/events: captures made elsewhere (another tablet) show up here too. */
+  /**
+   * An event from /api/events: captures made elsewhere (another tablet) show up here too, and each
+   * capture's cube check, which ends after the capture's answer.
+   */
   onEvent(event) {
-    if (event.kind === "capture" && this.session && event.data.session_id === this.session.id
-        && event.data.status === "done" && !this.capturing) {
+    if (!this.session || event.data.session_id !== this.session.id) return;
+    if (event.kind === "capture_check") {
+      if (this.lastCapture === event.data.position) this.setCaptureMessage(event.data.position, event.data.cameras);
+      this.reload().then(() => this.publishLatest());
+    } else if (event.kind === "capture" && event.data.status === "done" && !this.capturing) {
       this.reload().then(() => this.publishLatest());
     }
+  }
+
+  /** The capture message: who recorded, who saw the cube's 3 faces (or that the check is running). */
+  setCaptureMessage(position, cameras) {
+    const missed = cameras.filter((c) => !c.ok);
+    const checking = cameras.some((c) => c.checking);
+    this.messageBad = missed.length > 0;
+    this.message = `${position}: ${cameras.length - missed.length} of ${cameras.length} cameras recorded, `
+      + (checking ? "checking the cube's faces…" : `${cameras.filter(observed).length} saw the cube's 3 faces`)
+      + (missed.length ? `; missed: ${missed.map((c) => c.serial).join(", ")}` : "");
+    announce(this.message);
+    if (!this.capturing) this.render();
   }
 
   async capture(height) {
@@ -133,13 +152,9 @@ export class SessionPanel {
           if (!(error instanceof ApiError && error.status === 0) || attempt >= CAPTURE_RETRIES) throw error;
         }
       }
-      const missed = result.cameras.filter((c) => !c.ok);
-      this.messageBad = missed.length > 0;
-      this.message = `${result.position}: ${result.cameras.length - missed.length} of ${result.cameras.length} `
-        + `cameras recorded, ${result.cameras.filter(observed).length} saw the cube's 3 faces`
-        + (missed.length ? `; missed: ${missed.map((c) => c.serial).join(", ")}` : "");
+      this.lastCapture = result.position;
+      this.setCaptureMessage(result.position, result.cameras);
       this.app.booth.setCapture(result.cameras);
-      announce(this.message);
       await this.reload();
     } catch (error) {
       this.error = error instanceof ApiError && error.status === 409
@@ -322,9 +337,11 @@ function countByHeight(positions) {
 /** One capture: a summary line that says who missed and why, and the per-camera table. */
 export function renderCapture(position) {
   const missed = position.cameras.filter((c) => !c.ok);
-  const partial = position.cameras.filter((c) => c.ok && !observed(c));
+  const checking = position.cameras.some((c) => c.checking);
+  const partial = position.cameras.filter((c) => c.ok && !c.checking && !observed(c));
   const seen = position.cameras.filter(observed).length;
-  const summary = `${position.name}: ${seen} of ${position.cameras.length} cameras saw the cube's 3 faces`
+  const summary = (checking ? `${position.name}: checking the cube's faces…`
+    : `${position.name}: ${seen} of ${position.cameras.length} cameras saw the cube's 3 faces`)
     + (missed.length ? ` · missed: ${missed.map((c) => c.serial).join(", ")}` : "")
     + (partial.length ? ` · partial: ${partial.map((c) => c.serial).join(", ")}` : "");
   // open when something went wrong: a capture every camera saw needs no more than its summary line
@@ -339,7 +356,8 @@ export function renderCapture(position) {
       h("thead", {}, h("tr", {}, ["Camera", "Result", "Frames", "Depth fill", "Note"].map((t) => h("th", { scope: "col" }, t)))),
       h("tbody", {}, position.cameras.map((c) => h("tr", { class: c.ok ? (observed(c) ? "" : "row-partial") : "row-missed" },
         h("th", { scope: "row" }, c.serial),
-        h("td", {}, !c.ok ? "✕ missed" : c.three_faces ? "✓ 3 faces" : c.cube_seen ? "◐ part of cube" : "○ no cube"),
+        h("td", {}, !c.ok ? "✕ missed" : c.checking ? "… checking" : c.three_faces ? "✓ 3 faces"
+          : c.cube_seen ? "◐ part of cube" : "○ no cube"),
         h("td", {}, c.frames_kept ?? "—"),
         h("td", {}, typeof c.depth_fill_rate === "number" ? `${fmt(100 * c.depth_fill_rate, 0)} %` : "—"),
         h("td", { class: "note" }, shortPaths(c.error || c.note || "")))))));

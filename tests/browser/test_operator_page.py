@@ -45,6 +45,7 @@ CAMERAS = 12
 PROTOCOL_CAPTURES = 4  # the checklist's captures per height (the paper's protocol)
 CALIBRATION_TIMEOUT_MS = 150_000
 CAPTURE_TIMEOUT_MS = 30_000
+CHECK_TIMEOUT_MS = 60_000  # a capture's cube check, after its answer (the first also starts the workers)
 PREVIEW_WINDOW_S = 4.0  # how long the preview refresh rate is measured
 IDLE_WINDOW_S = 1.5  # API latency with the previews stopped, for comparison
 LATENCY_SAMPLE_S = 0.1
@@ -302,8 +303,10 @@ def test_operator_flow_from_an_empty_session_to_a_published_calibration(
         capture(page, height, 1)
         summary = page.locator(".capture").first.locator("summary")
         expect(summary).to_contain_text(f"h{height:02d}-c1")
-        if height == first_pass[0]:
-            expect(summary).to_contain_text(f"{CAMERAS} of {CAMERAS} cameras saw the cube's 3 faces")
+        if height == first_pass[0]:  # the cube check follows the answer (the first also starts its workers)
+            expect(summary).to_contain_text("checking the cube's faces")
+            expect(summary).to_contain_text(f"{CAMERAS} of {CAMERAS} cameras saw the cube's 3 faces",
+                                            timeout=CHECK_TIMEOUT_MS)
             page.wait_for_function("() => [...document.querySelectorAll('.tile[data-serial]')]"
                                    ".every(t => t.dataset.state === 'faces' && t.querySelector('img').src)")
             expect(page.locator("#calibrate")).to_be_enabled()
@@ -435,7 +438,8 @@ def test_a_camera_that_fails_shows_its_error(broken_service: Service, page: Page
     capture(page, 1, 1)
     missing, corrupt = MISSING[1], CORRUPT[1]
     summary = page.locator(".capture[data-position='h01-c1'] summary")
-    expect(summary).to_contain_text(f"{CAMERAS - 2} of {CAMERAS} cameras saw the cube's 3 faces")
+    expect(summary).to_contain_text(f"{CAMERAS - 2} of {CAMERAS} cameras saw the cube's 3 faces",
+                                    timeout=CHECK_TIMEOUT_MS)
     expect(summary).to_contain_text(f"missed: {missing}, {corrupt}")
     reasons = page.locator(".capture[data-position='h01-c1'] .missed")
     expect(reasons).to_contain_text("holds no recording of it")

@@ -73,8 +73,11 @@ class Service:
         return self.data / "sessions" / f"{self.session:06d}"
 
     def capture(self, height: int) -> httpx.Response:
-        return self.client.post(f"/api/sessions/{self.session}/captures", json={"height": height},
-                                headers=self.operator)
+        """POST a capture; returns once its cube check, which writes beside its files, has ended."""
+        response = self.client.post(f"/api/sessions/{self.session}/captures", json={"height": height},
+                                    headers=self.operator)
+        self.context.desk.finish_check()
+        return response
 
     def capture_events(self) -> list[dict[str, Any]]:
         return [e.data for e in self.context.store.events_after(0, 100_000) if e.kind == "capture"]

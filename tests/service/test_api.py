@@ -131,8 +131,9 @@ def booth(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Booth]:
         started = client.post(f"/api/sessions/{session}/calibrate", headers=operator)
         assert started.status_code == 202
         context = client.app.state.context
-        context.worker.run_burst()
+        context.worker.run_burst()  # the last capture's cube check may still run: the calibration copes
         job = client.get(f"/api/jobs/{started.json()['job_id']}", headers=operator).json()
+        context.desk.finish_check()
         _keep_for_later(context.store, data, tmp_path_factory.getbasetemp() / CALIBRATED_CACHE)
         yield Booth(client, operator, reader, recordings, data, session, captures, job)
 
@@ -154,6 +155,52 @@ def test_a_captured_session_calibrates_into_the_first_current_version(booth: Boo
     assert document.source["session"] == booth.session
     session_folder = booth.data / "sessions" / f"{booth.session:06d}"
     assert len(list(session_folder.glob("h*-c*/*.bag"))) == 96  # re-runnable offline with `booth calibrate`
+
+
+def test_a_capture_answers_before_its_cube_check_whose_results_follow_in_an_event_and_the_session(
+    booth: Booth,
+) -> None:
+    truth = json.loads((booth.recordings / "ground_truth.json").read_text())["three_face_views"]
+    events = [e for e in booth.client.app.state.context.store.events_after(0, 100_000)
+              if e.kind in ("capture", "capture_check") and e.data.get("session_id") == booth.session]
+    positions = booth.client.get(f"/api/sessions/{booth.session}", headers=booth.operator).json()["positions"]
+
+    # the answer: every camera recorded, its cube check still to come
+    assert all(c["checking"] and c["three_faces"] is None for capture in booth.captures for c in capture["cameras"])
+    # each capture's check ends (with the cameras' results) before the next capture starts
+    order = [(e.kind, e.data.get("status"), e.data["capture_id"]) for e in events if "capture_id" in e.data]
+    starts = [capture_id for kind, status, capture_id in order if status == "running"]
+    checks = [capture_id for kind, _, capture_id in order if kind == "capture_check"]
+    assert checks == starts
+    for index, capture_id in enumerate(starts[1:], start=1):
+        assert order.index(("capture_check", None, starts[index - 1])) < order.index(("capture", "running", capture_id))
+    # the session holds the results: the cameras that really see the cube's 3 faces, and their extraction kept
+    session_folder = booth.data / "sessions" / f"{booth.session:06d}"
+    for position in positions:
+        assert not any(c["checking"] for c in position["cameras"]), position["name"]
+        seen = {c["serial"] for c in position["cameras"] if c["three_faces"]}
+        # the renderer's set turns each face at least MIN_FACE_COS towards the camera; the check also
+        # finds faces seen more obliquely
+        assert set(truth[position["name"]]) <= seen, position["name"]
+        assert len(list((session_folder / position["name"]).glob("*.features.npz"))) == 12
+
+
+def test_a_cube_check_the_service_stopped_before_is_ended_at_start_up(tmp_path: Path, booth: Booth) -> None:
+    client, operator, _ = _service(tmp_path, booth.recordings)
+    with client:
+        session = client.post("/api/sessions", headers=operator).json()["id"]
+        assert client.post(f"/api/sessions/{session}/captures", json={"height": 1}, headers=operator).status_code == 201
+        context = client.app.state.context
+        context.desk.finish_check()
+        position = context.store.positions(session)[0]
+        crashed = [{**camera, "checking": True, "three_faces": None, "cube_seen": None} for camera in position.cameras]
+        context.store.update_captures(session, position.name, crashed, event={"session_id": session})
+
+        context.desk.recover()
+
+        cameras = client.get(f"/api/sessions/{session}", headers=operator).json()["positions"][0]["cameras"]
+        assert all(not c["checking"] and "stopped before this camera's cube check" in c["note"] for c in cameras)
+        assert context.store.events_after(0, 100_000)[-1].kind == "capture_check"
 
 
 def test_the_report_says_what_the_version_was_made_of(booth: Booth) -> None:
