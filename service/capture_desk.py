@@ -61,6 +61,16 @@ def summary_dict(summary: CameraSummary, session_folder: Path, checking: bool = 
     }
 
 
+def grouped_errors(cameras: list[dict[str, Any]]) -> str:
+    """The cameras' errors, each reason once with the serials it names (a lost host fails them all alike)."""
+    serials_by_reason: dict[str, list[str]] = {}
+    for camera in cameras:
+        if camera["error"]:
+            reason = camera["error"].removeprefix(f"camera {camera['serial']}: ")
+            serials_by_reason.setdefault(reason, []).append(camera["serial"])
+    return "; ".join(f"{', '.join(serials)}: {reason}" for reason, serials in serials_by_reason.items())
+
+
 def checked_summary(camera: Mapping[str, Any], summary: CameraSummary | None) -> dict[str, Any]:
     """A camera's recorded summary with its cube check's outcome (one that was not checked: unchanged)."""
     if summary is None:
@@ -162,8 +172,8 @@ class CaptureDesk:
         later = set(result.faces_later.bursts) if result.faces_later is not None else set()
         cameras = [summary_dict(summary, folder, summary.serial in later) for summary in result.cameras]
         if not result.written:
-            errors = "; ".join(f"{c['serial']}: {c['error']}" for c in cameras if c["error"])
-            raise CaptureFailedError(f"capture of height {height}: no camera delivered frames ({errors})")
+            raise CaptureFailedError(f"capture of height {height}: no camera delivered frames "
+                                     f"({grouped_errors(cameras)})")
         done = {"session_id": session_id, "position": result.position, "height": height, "status": "done",
                 "capture_id": capture_id, "written": len(result.written), "failed": list(result.failed)}
         body = {"position": result.position, "height": height, "source": result.source,

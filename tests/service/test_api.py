@@ -442,7 +442,7 @@ def test_every_started_capture_ends_with_an_event_also_when_it_fails(
     first, second = events[:2], events[2:]
     assert first[0]["capture_id"] == first[1]["capture_id"] != second[0]["capture_id"] == second[1]["capture_id"]
     assert first[1]["error"] == failed.json()["detail"]
-    assert f"{serials[0]}: camera {serials[0]}: not connected" in first[1]["error"]
+    assert f"{serials[0]}, {serials[1]}" in first[1]["error"] and first[1]["error"].count("not connected") == 1
     assert second[1]["position"] == done.json()["position"] == "h01-c1" and second[1]["written"] == 12
 
 
