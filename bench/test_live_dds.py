@@ -1,15 +1,17 @@
 """Issue 14's live-booth targets, measured over DDS on loopback (run: pytest bench/test_live_dds.py -m bench -s).
 
 The standard virtual booth (12 cameras at 848 x 480, 6 heights x 4 captures, 3 frames each) is
-served by four ``booth camera-host`` processes of three cameras each at 15 fps; the service runs
+served by four ``booth camera-host`` processes of three cameras each at 15 fps (``BENCH_LIVE_FPS``), at
+niceness 10 (``BENCH_HOST_NICENESS``: they stand for the booth's camera PCs); the service runs
 live on it (``dds_domain``), as ``booth serve --dds-domain N`` would, behind FastAPI's TestClient.
 While the operator page is emulated (each camera's preview asked for every 0.9 s, two requests in
 flight, as ``web/booth.js`` does), a session of 24 captures is taken: before each, the hosts switch
 to the next position (the operator moved the cube) and the capture is posted half a second later.
 Then one host is killed (``kill -9``) and restarted. Figures:
 
-- request to answer of each capture (the service's whole capture: burst, stillness check, durable
-  writes, the three-face check kept for the calibration): target <= 3 s;
+- request to answer of each capture (burst, stillness check, durable writes): target <= 3 s; and request
+  to the end of its cube check (every camera's extraction kept for the calibration, which the service
+  runs after answering; the next capture is posted once it has ended, as an operator moving the cube would);
 - each camera's preview refresh rate while the page is open, and the camera starts, stops and
   restarts during the session: targets >= 1 Hz and zero;
 - the killed host's cameras reported disconnected (target <= 10 s) and capturing again after the
@@ -55,7 +57,7 @@ with warnings.catch_warnings():  # starlette prefers httpx2; httpx is what this 
 
 pytestmark = [pytest.mark.bench, pytest.mark.timeout(3600)]
 
-FPS = 15  # a 2-core host carries 12 cameras at 6-15 fps
+FPS = int(os.environ.get("BENCH_LIVE_FPS", "15"))  # a 2-core host carries 12 cameras at 6-15 fps
 CAPTURE_TOML = f"""
 [capture]
 frames = 3
@@ -64,6 +66,10 @@ fps = {FPS}
 HOST = "testserver"
 PREVIEW_PERIOD_S = 0.9  # web/booth.js PREVIEW_PERIOD_MS
 PREVIEW_CONCURRENCY = 2  # web/booth.js PREVIEW_CONCURRENCY
+# The hosts stand for the booth's camera PCs: at this niceness (BENCH_HOST_NICENESS) they leave the cores
+# to the service first, whose figures these are; 0 shares the cores equally (the hosts' publishing then
+# takes most of them: the figures of both are in the README)
+HOST_NICENESS = int(os.environ.get("BENCH_HOST_NICENESS", "10"))
 CUBE_PLACED_S = 0.5  # between the hosts serving the next position and the capture: the operator's click
 READY_TIMEOUT_S = 180.0
 CAPTURE_BUDGET_S = 3.0
@@ -159,7 +165,7 @@ def service(standard_set: Path, tmp_path_factory: pytest.TempPathFactory) -> Ite
     operator = create_token(store, Role.OPERATOR)[1]
     store.close()
     settings = load_settings(data_dir=data, dds_domain=domain, nightly_cron="", allowed_hosts=[HOST])
-    with camera_hosts(standard_set, groups, domain, fps=FPS) as hosts:
+    with camera_hosts(standard_set, groups, domain, fps=FPS, niceness=HOST_NICENESS) as hosts:
         backend = LiveBackend(booth, dds_domain=domain, segmentation=segmentation_params(booth))
         client = TestClient(create_app(settings, backend=backend, start_worker=False))
         with client:
@@ -170,7 +176,8 @@ def service(standard_set: Path, tmp_path_factory: pytest.TempPathFactory) -> Ite
 def test_live_booth_over_dds(service: dict[str, Any], standard_set: Path) -> None:
     client, headers, backend = service["client"], service["headers"], service["backend"]
     hosts, booth = service["hosts"], service["booth"]
-    figures: dict[str, Any] = {"cameras": len(booth.serials), "fps": FPS, "resolution": "848x480", "hosts": 4}
+    figures: dict[str, Any] = {"cameras": len(booth.serials), "fps": FPS, "resolution": "848x480", "hosts": 4,
+                               "host_niceness": HOST_NICENESS}
     started = time.monotonic()
     figures["all_streaming_s"] = round(wait_for(
         lambda: all(h.state == CameraState.READY for h in backend.health().values()), "every camera streaming"), 1)
@@ -180,7 +187,7 @@ def test_live_booth_over_dds(service: dict[str, Any], standard_set: Path) -> Non
     positions = sorted(open_recording_set(standard_set).positions)
     before = {serial: (s.starts, s.stops, s.restarts) for serial, s in backend.streams().items()}
 
-    captures_s, loads, frames_s, stillness_s = [], [], [], []
+    captures_s, checked_s, loads, frames_s, stillness_s = [], [], [], [], []
     with Page(client, headers, booth.serials) as page:
         page_open = time.monotonic()
         for position in positions:
@@ -193,8 +200,11 @@ def test_live_booth_over_dds(service: dict[str, Any], standard_set: Path) -> Non
             loads.append(load())
             frames_s.append(backend.last_capture_s["frames"])
             stillness_s.append(backend.last_capture_s["stillness"])
-            print(f"{position}: {captures_s[-1]:.2f} s (load {loads[-1]:.1f})", flush=True)
             assert response.status_code == 201, response.text
+            client.app.state.context.desk.finish_check()
+            checked_s.append(time.monotonic() - asked)
+            print(f"{position}: {captures_s[-1]:.2f} s, checked after {checked_s[-1]:.2f} s (load {loads[-1]:.1f})",
+                  flush=True)
             body = response.json()
             assert all(camera["ok"] for camera in body["cameras"]), body
         page_closed = time.monotonic()
@@ -206,6 +216,7 @@ def test_live_booth_over_dds(service: dict[str, Any], standard_set: Path) -> Non
         "captures": len(captures_s),
         "capture_s": {"median": round(statistics.median(captures_s), 2), "max": round(max(captures_s), 2),
                       "min": round(min(captures_s), 2)},
+        "cube_check_ended_s": {"median": round(statistics.median(checked_s), 2), "max": round(max(checked_s), 2)},
         "of_which_frames_s": {"median": round(statistics.median(frames_s), 2), "max": round(max(frames_s), 2)},
         "of_which_stillness_s": {"median": round(statistics.median(stillness_s), 2),
                                  "max": round(max(stillness_s), 2)},
@@ -240,7 +251,7 @@ def test_live_booth_over_dds(service: dict[str, Any], standard_set: Path) -> Non
     figures["accuracy_captured_over_dds"] = {k: round(v, 4) for k, v in errors_of(session_copy, truth).items()}
     figures["accuracy_read_from_disk"] = {k: round(v, 4) for k, v in errors_of(standard_set, truth).items()}
     figures["total_s"] = round(time.monotonic() - started, 1)
-    record("live_dds", figures)
+    record(f"live_dds_{FPS}fps", figures)
 
     assert figures["capture_s"]["max"] <= CAPTURE_BUDGET_S, "a 12-camera capture over DDS within 3 s"
     assert figures["preview_hz_per_camera"]["min"] >= PREVIEW_MIN_HZ

@@ -8,6 +8,7 @@ per stream ``info``, ``info/camera_info``, ``image/data``, ``image/metadata`` an
 from __future__ import annotations
 
 import dataclasses
+import functools
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -45,6 +46,7 @@ DEPTH_UNITS_DESCRIPTION = "Number of meters represented by a single depth unit"
 SENSOR_NAMES = {0: DEPTH_SENSOR_NAME, 1: COLOR_SENSOR_NAME, 2: "Motion Module"}
 
 
+@functools.cache  # its serializers are generated code, compiled on first use: once per process, not per file
 def _typestore() -> Any:
     store = get_typestore(Stores.ROS1_NOETIC)
     store.register(get_types_from_msg(STREAM_INFO_MSGDEF, "realsense_msgs/msg/StreamInfo"))

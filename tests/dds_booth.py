@@ -97,9 +97,10 @@ class HostError(RuntimeError):
 class HostProcess:
     """One ``booth camera-host`` process: its command, its output lines and its standard error."""
 
-    def __init__(self, arguments: Sequence[str], name: str) -> None:
+    def __init__(self, arguments: Sequence[str], name: str, niceness: int = 0) -> None:
         self.arguments = list(arguments)
         self.name = name
+        self.niceness = niceness
         self.process: subprocess.Popen[str] | None = None
         self.stopped = False  # SIGSTOP-ed by the test
         self._lines: queue.Queue[str | None] = queue.Queue()
@@ -123,7 +124,8 @@ class HostProcess:
         self._lines = queue.Queue()
         self._stderr = tempfile.TemporaryFile("w+", encoding="utf-8")  # noqa: SIM115 - lives as long as the host
         self.process = subprocess.Popen(
-            [sys.executable, "-m", "service.cli", "camera-host", *self.arguments],
+            [*(["nice", "-n", str(self.niceness)] if self.niceness else []),  # nice execs: the pid is the host's
+             sys.executable, "-m", "service.cli", "camera-host", *self.arguments],
             stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=self._stderr, text=True, bufsize=1,
         )
         threading.Thread(target=self._pump, args=(self.process.stdout, self._lines), daemon=True,
@@ -217,7 +219,7 @@ class CameraHosts:
     """Camera hosts serving groups of one recording set's cameras on one domain (see :func:`camera_hosts`)."""
 
     def __init__(self, recording_set: Path, groups: Sequence[Sequence[str]], domain: int, fps: float,
-                 names: Sequence[str] | None = None) -> None:
+                 names: Sequence[str] | None = None, niceness: int = 0) -> None:
         if not float(fps).is_integer():
             raise ValueError(f"fps {fps}: a camera host serves whole frame rates (DDS profiles carry integers)")
         self.recording_set = Path(recording_set)
@@ -230,7 +232,7 @@ class CameraHosts:
         self.hosts = [
             HostProcess(["--playback", str(self.recording_set), "--serials", ",".join(group), "--domain",
                          str(domain), "--fps", str(self.fps), *(["--name", self.names[index]] if self.names else [])],
-                        f"camera-host {index} ({','.join(group)})")
+                        f"camera-host {index} ({','.join(group)})", niceness)
             for index, group in enumerate(self.groups)
         ]
         self.position: str | None = None  # the position switched to last; None: each host's first
@@ -304,11 +306,13 @@ class CameraHosts:
 
 @contextmanager
 def camera_hosts(recording_set: Path, groups: Sequence[Sequence[str]], domain: int, fps: float = 15,
-                 ready_timeout_s: float = READY_TIMEOUT_S, names: Sequence[str] | None = None) -> Iterator[CameraHosts]:
+                 ready_timeout_s: float = READY_TIMEOUT_S, names: Sequence[str] | None = None,
+                 niceness: int = 0) -> Iterator[CameraHosts]:
     """One ``booth camera-host --playback`` process per group of serials, all on ``domain`` at ``fps`` (a whole
-    number of frames per second), each announcing the host name of ``names`` (default: this machine's);
+    number of frames per second), each announcing the host name of ``names`` (default: this machine's) and
+    run at ``niceness`` (hosts that stand for other PCs leave this one's cores to the service first);
     yields once every host said ``ready`` (a HostError with the host's stderr if one did not)."""
-    hosts = CameraHosts(recording_set, groups, domain, fps, names)
+    hosts = CameraHosts(recording_set, groups, domain, fps, names, niceness)
     try:
         hosts.start(ready_timeout_s)
         yield hosts
