@@ -222,7 +222,11 @@ class Supervisor:
         while True:
             try:
                 request_id, kind, *payload = connection.recv()
-            except (EOFError, OSError):
+            except (EOFError, OSError, TypeError) as error:
+                if connection.closed:  # closed here (_down, close) while it waited: the read fails, TypeError included
+                    return
+                if isinstance(error, TypeError):
+                    raise
                 if generation == self._generation:
                     process.join(self._timing.kill_grace_s)
                     starting, self._starting = self._starting, ""
