@@ -156,6 +156,12 @@ export class SessionPanel {
       this.setCaptureMessage(result.position, result.cameras);
       this.app.booth.setCapture(result.cameras);
       await this.reload();
+      // a check that ended before the answer was read (or a repeated request's saved answer)
+      const recorded = this.session?.positions?.find((p) => p.name === result.position);
+      if (recorded && !recorded.cameras.some((c) => c.checking)) {
+        this.setCaptureMessage(recorded.name, recorded.cameras);
+        this.publishLatest();
+      }
     } catch (error) {
       this.error = error instanceof ApiError && error.status === 409
         ? `Another capture is running: ${error.message}`

@@ -305,6 +305,7 @@ def test_operator_flow_from_an_empty_session_to_a_published_calibration(
         expect(summary).to_contain_text(f"h{height:02d}-c1")
         if height == first_pass[0]:  # the cube check follows the answer (the first also starts its workers)
             expect(summary).to_contain_text("checking the cube's faces")
+            save_screenshot(page, "capture-checking")
             expect(summary).to_contain_text(f"{CAMERAS} of {CAMERAS} cameras saw the cube's 3 faces",
                                             timeout=CHECK_TIMEOUT_MS)
             page.wait_for_function("() => [...document.querySelectorAll('.tile[data-serial]')]"
