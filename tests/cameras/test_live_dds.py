@@ -39,6 +39,7 @@ SIZE = (424, 240)
 FRAMES = 2
 POSITION = "h01-c1"  # what the hosts serve first (the first position in sorted order)
 DEADLINE_S = 60.0  # every wait for an outcome: discovery, starts and settling on a loaded machine
+LISTED_S = 30.0  # the depth-only host's camera named; beyond this its host is started once more
 SCENARIO = """\
 base = "quick"
 name = "dds-booth"
@@ -50,13 +51,22 @@ captures_per_height = 1
 TIMING = LiveTiming(frame_timeout_s=2.0, incomplete_grace_s=3.0)
 
 
-def wait_for(condition: Callable[[], Any], what: str, deadline_s: float = DEADLINE_S) -> Any:
+def wait_for(condition: Callable[[], Any], what: str | Callable[[], str], deadline_s: float = DEADLINE_S) -> Any:
+    """``condition()``'s first true value within ``deadline_s``; fails saying ``what`` (or what it returns then)."""
+    value = wait_for_or_none(condition, deadline_s)
+    if value is None:
+        pytest.fail(f"not within {deadline_s:g} s: {what() if callable(what) else what}")
+    return value
+
+
+def wait_for_or_none(condition: Callable[[], Any], deadline_s: float) -> Any:
+    """``condition()``'s first true value within ``deadline_s``, else None."""
     deadline = time.monotonic() + deadline_s
     while time.monotonic() < deadline:
         if value := condition():
             return value
         time.sleep(0.2)
-    pytest.fail(f"not within {deadline_s:g} s: {what}")
+    return None
 
 
 def descendants(pid: int) -> list[int]:
@@ -223,9 +233,16 @@ def test_a_host_serving_depth_only_has_its_missing_colour_named(
     write_bag(root / POSITION / f"{depth_only}.bag", Recording(recording.device, recording.depth_scale,
                                                             recording.depth_intrinsics, recording.depth, None, None))
 
-    with camera_hosts(root, [[depth_only]], domain, fps=FPS):
-        health = wait_for(lambda: (h := backend.health()[depth_only]).state == CameraState.FAILED and
-                          "colour" in h.detail and h, "the depth-only camera named")
+    def named() -> Any:
+        return (h := backend.health()[depth_only]).state == CameraState.FAILED and "colour" in h.detail and h
+
+    with camera_hosts(root, [[depth_only]], domain, fps=FPS) as depth_host:
+        if not wait_for_or_none(named, LISTED_S):
+            # Once in a few full-suite runs the SDK never listed the new host's camera (the same serial
+            # just left): a second host process, as systemd's Restart= would start, is listed
+            depth_host.kill(0, signal.SIGTERM)
+            depth_host.restart(0)
+        health = wait_for(named, lambda: f"the depth-only camera named (its health: {backend.health()[depth_only]})")
         result = capture(backend)[depth_only]
 
     assert "colour" in health.action
