@@ -11,7 +11,7 @@ import logging
 import sqlite3
 import threading
 import uuid
-from collections.abc import Callable, Iterator, Mapping
+from collections.abc import Iterator, Mapping
 from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
@@ -21,6 +21,7 @@ from cameras.capture import (
     CameraSummary,
     CaptureManager,
     CaptureStorageError,
+    FaceCheck,
     PositionCapture,
     SummaryLevel,
     discard_position,
@@ -194,9 +195,8 @@ class CaptureDesk:
         logger.info("captured %s for session %s: %d cameras written, %d failed, %.1f s", result.position, session_id,
                     len(result.written), len(result.failed), result.elapsed_s, extra=where)
         if result.faces_later is not None:
-            check = result.faces_later
-            self._check = self._checks.submit(lambda: self._check_faces(session_id, result.position, capture_id,
-                                                                         cameras, check.run))
+            self._check = self._checks.submit(self._check_faces, session_id, result.position, capture_id, cameras,
+                                              result.faces_later)
         return body
 
     def finish_check(self) -> None:
@@ -205,11 +205,11 @@ class CaptureDesk:
             self._check.result()
 
     def _check_faces(self, session_id: int, position: str, capture_id: str, cameras: list[dict[str, Any]],
-                     run: Callable[[IsolatedPool | None], dict[str, CameraSummary]]) -> None:
+                     check: FaceCheck) -> None:
         """A capture's cube check: its cameras' results into the position's rows and a ``capture_check`` event."""
         where = {"session_id": session_id, "position": position, "capture_id": capture_id}
         try:
-            found = run(self.extractor)
+            found = check.run(self.extractor)
             checked = [checked_summary(camera, found.get(camera["serial"])) for camera in cameras]
             self.store.update_captures(session_id, position, checked,
                                        event={**where, "cameras": checked})
