@@ -40,13 +40,16 @@ class CameraCalibration:
     # Added by the global method (None / "unchecked" for methods that do not estimate them):
     # the estimated depth correction, applied on top of ``depth_scale``; the formal 1-sigma pose
     # uncertainty from the Jacobian; the held-out error (cube centre distance and rotation angle to
-    # the other cameras at positions left out of the solve, RMS); and the verdict
+    # the other cameras at positions left out of the solve, RMS: its consistency); the pose error those
+    # disagreements predict (camera centre mm, rotation deg; a 2-sigma bound); and the verdict
     # ("ok" | "weak" | "failed") with its reason.
     depth_correction: DepthCorrection | None = None
     uncertainty_deg: float | None = None
     uncertainty_mm: float | None = None
     heldout_mm: float | None = None
     heldout_deg: float | None = None
+    predicted_mm: float | None = None
+    predicted_deg: float | None = None
     verdict: str = "unchecked"
     verdict_reason: str = ""
 

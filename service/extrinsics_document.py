@@ -117,8 +117,10 @@ class CameraExtrinsics(BaseModel):
     (``DepthCorrection.to_dict``: the scale it estimated on top of booth.toml's factor and the smooth
     field over the image, whose formula it states), the formal 1-sigma ``uncertainty_deg`` /
     ``uncertainty_mm``, the ``heldout_mm`` / ``heldout_deg`` error on positions left out of the
-    solve, and ``verdict`` ("ok", "weak", "failed"; "unchecked" for the paper method) with its
-    ``verdict_reason``. ``T_booth_from_camera`` (only with a booth frame): the pose in the booth frame.
+    solve (consistency), the ``predicted_mm`` / ``predicted_deg`` pose accuracy those held-out
+    positions imply (camera centre, rotation; a 2-sigma bound), and ``verdict`` ("ok", "weak",
+    "failed"; "unchecked" for the paper method) with its ``verdict_reason``. ``T_booth_from_camera``
+    (only with a booth frame): the pose in the booth frame.
     """
 
     model_config = ConfigDict(extra="allow")
@@ -136,6 +138,8 @@ class CameraExtrinsics(BaseModel):
     uncertainty_mm: float | None = None
     heldout_mm: float | None = None
     heldout_deg: float | None = None
+    predicted_mm: float | None = None
+    predicted_deg: float | None = None
     verdict: str = "unchecked"
     verdict_reason: str = ""
     T_booth_from_camera: list[list[float]] | None = None
@@ -313,6 +317,7 @@ def document_from_result(result: CalibrationResult, source: dict[str, Any], vers
             depth_correction=camera.depth_correction.to_dict() if camera.depth_correction is not None else None,
             uncertainty_deg=camera.uncertainty_deg, uncertainty_mm=camera.uncertainty_mm,
             heldout_mm=camera.heldout_mm, heldout_deg=camera.heldout_deg,
+            predicted_mm=camera.predicted_mm, predicted_deg=camera.predicted_deg,
             verdict=camera.verdict, verdict_reason=camera.verdict_reason,
             T_booth_from_camera=None if booth_frame is None
             else booth_frame.in_booth(camera.T_reference_from_camera).tolist(),

@@ -74,8 +74,8 @@ def _percent(value: float | None) -> str:
 
 def _camera_table(run: CalibrationRun, errors: GroundTruthErrors | None) -> list[str]:
     header = ("| camera | row | col | residual mm | residual deg | observations | depth scale | field RMS % | "
-              "1-sigma deg | 1-sigma mm | held-out mm | held-out deg | verdict |")
-    rule = "| --- " * 13 + "|"
+              "1-sigma deg | 1-sigma mm | held-out mm | held-out deg | predicted mm | predicted deg | verdict |")
+    rule = "| --- " * 15 + "|"
     if errors is not None:
         header, rule = header + " error vs truth deg | error vs truth mm |", rule + " --- | --- |"
     lines = [header, rule]
@@ -85,7 +85,8 @@ def _camera_table(run: CalibrationRun, errors: GroundTruthErrors | None) -> list
                 f"{_fmt(camera.residual_deg, 3)} | {camera.observations} | {camera.total_depth_scale:.5f} | "
                 f"{_percent(correction.field_rms if correction and correction.has_field else None)} | "
                 f"{_fmt(camera.uncertainty_deg, 4)} | {_fmt(camera.uncertainty_mm, 3)} | "
-                f"{_fmt(camera.heldout_mm)} | {_fmt(camera.heldout_deg, 3)} | {camera.verdict} |")
+                f"{_fmt(camera.heldout_mm)} | {_fmt(camera.heldout_deg, 3)} | "
+                f"{_fmt(camera.predicted_mm)} | {_fmt(camera.predicted_deg, 3)} | {camera.verdict} |")
         if errors is not None:
             error = errors.camera(camera.serial)
             line += f" {error.rotation_deg:.3f} | {error.translation_mm:.2f} |"

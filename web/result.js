@@ -246,7 +246,7 @@ export class ResultPanel {
     const changes = new Map((this.diff?.cameras || []).map((c) => [c.serial, c]));
     const truth = new Map((this.report?.ground_truth?.cameras || []).map((c) => [c.serial, c]));
     const compare = this.compareTo;
-    const headers = ["Camera", "Position", "Verdict", "Residual mm / °", "Held-out mm / °", "Uncertainty (1σ) mm / °",
+    const headers = ["Camera", "Position", "Verdict", "Residual mm / °", "Held-out mm / °", "Predicted accuracy mm / °", "Uncertainty (1σ) mm / °",
       "Depth scale", "Observations"];
     if (compare !== null) headers.push(`Change vs version ${compare} mm / °`);
     if (truth.size) headers.push("Error vs truth mm / °");
@@ -265,6 +265,7 @@ export class ResultPanel {
               c.verdict_reason ? h("span", { class: "reason" }, ` ${c.verdict_reason}`) : null),
             h("td", {}, c.calibrated ? `${fmt(c.residual_mm, 2)} / ${fmt(c.residual_deg, 3)}` : "—"),
             h("td", {}, c.calibrated ? `${fmt(c.heldout_mm, 2)} / ${fmt(c.heldout_deg, 3)}` : "—"),
+            h("td", {}, c.calibrated ? `${fmt(c.predicted_mm, 2)} / ${fmt(c.predicted_deg, 3)}` : "—"),
             h("td", {}, c.calibrated ? `${fmt(c.uncertainty_mm, 2)} / ${fmt(c.uncertainty_deg, 3)}` : "—"),
             h("td", {}, c.calibrated ? fmt(c.depth_scale, 4) : "—"),
             h("td", {}, c.calibrated ? String(c.observations) : "0"),

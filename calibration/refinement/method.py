@@ -68,7 +68,8 @@ def assemble_result(
         positions = tuple(r.position for r in reconstructions if camera.serial in r.serials and len(r.serials) > 1)
         heldout = details.heldout.get(camera.serial)
         pose_sigma = uncertainty.get(camera.serial, PoseUncertainty(0.0, 0.0))
-        rating, reason = verdict(camera.serial == initial.reference_camera, len(positions), pose_sigma, heldout)
+        rating, reason = verdict(camera.serial == initial.reference_camera, len(positions), pose_sigma, heldout,
+                                 details.model_spread.get(camera.serial))
         correction = corrections[camera.serial]
         cameras.append(
             replace(
@@ -84,6 +85,8 @@ def assemble_result(
                 uncertainty_mm=pose_sigma.translation_mm,
                 heldout_mm=heldout.heldout_mm if heldout else None,
                 heldout_deg=heldout.heldout_deg if heldout else None,
+                predicted_mm=heldout.predicted_mm if heldout else None,
+                predicted_deg=heldout.predicted_deg if heldout else None,
                 verdict=rating,
                 verdict_reason=reason,
             )

@@ -10,6 +10,7 @@ import numpy as np
 from calibration.camera_model import Intrinsics
 from calibration.depth_model import DepthCorrection
 from calibration.errors import CalibrationError
+from calibration.metrics import M_TO_MM
 from calibration.observation import CubeObservation
 from calibration.refinement.params import DEFAULT_PARAMS, RefinementParams
 from calibration.refinement.problem import CameraState, build_problem
@@ -17,7 +18,8 @@ from calibration.refinement.solver import Solution, solve
 from calibration.result import CalibrationResult
 from calibration.scene_planes import PLANE_POINTS_MIN
 from calibration.stopwatch import Stopwatch
-from calibration.uncertainty import FoldModel, HeldOutError, holdout_check, holdout_folds
+from calibration.transforms import rotation_angle_deg, translation_distance_m
+from calibration.uncertainty import FoldModel, HeldOutError, ModelSpread, clearly_better, holdout_check, holdout_folds
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -96,7 +98,9 @@ def _holdout(
     intrinsics: Mapping[str, Intrinsics] | None,
     field_cameras: frozenset[str] | None = None,
 ) -> dict[str, HeldOutError]:
-    folds = holdout_folds(fit.solution.problem.positions, params.holdout_folds)
+    poses = fit.solution.cube_poses
+    centres = {position: poses[position][:3, 3] for position in fit.solution.problem.positions if position in poses}
+    folds = holdout_folds(centres, params.holdout_folds)
     # The same share of plane points as of face points keeps the two in the full solve's balance.
     share = params.holdout_points_per_face / params.max_points_per_face
     fold_params = replace(
@@ -130,8 +134,9 @@ def _field_choice(
 class GlobalRefinement:
     """What :func:`refine_global_details` did: the chosen ``fit``, the cameras whose field was kept,
     held-out errors per camera of the rigid-and-scale model, of the model with every eligible field,
-    and of the chosen one; ``timings_s``: seconds in "global_refinement" and "holdout" (empty
-    without a clock)."""
+    and of the chosen one; ``model_spread``: per camera whose held-out positions do not clearly
+    prefer the chosen model, how far the other model puts it; ``timings_s``: seconds in
+    "global_refinement" and "holdout" (empty without a clock)."""
 
     fit: GlobalFit
     field_cameras: frozenset[str]
@@ -139,6 +144,36 @@ class GlobalRefinement:
     heldout_field: dict[str, HeldOutError]
     heldout: dict[str, HeldOutError]
     timings_s: dict[str, float] = field(default_factory=dict)
+    model_spread: dict[str, ModelSpread] = field(default_factory=dict)
+
+
+def _model_spread(
+    chosen: GlobalFit,
+    field_cameras: frozenset[str],
+    rigid: GlobalFit,
+    with_fields: GlobalFit,
+    heldout_rigid: Mapping[str, HeldOutError],
+    heldout_field: Mapping[str, HeldOutError],
+    candidates: frozenset[str],
+) -> dict[str, ModelSpread]:
+    """Per field candidate whose held-out errors do not clearly prefer the chosen model over the
+    other: the distance between the poses the two models give it. The held-out check cannot see a
+    pose error that cancels a depth error everywhere the cube went (a tilt on a camera looking level
+    at it), so where it cannot choose, the two answers' spread is how well the camera is known."""
+    spread = {}
+    for serial in sorted(candidates):
+        pose = chosen.solution.cameras.get(serial)
+        kept = serial in field_cameras
+        other = (rigid if kept else with_fields).solution.cameras.get(serial)
+        mine, theirs = (heldout_field if kept else heldout_rigid).get(serial), \
+            (heldout_rigid if kept else heldout_field).get(serial)
+        if pose is None or other is None or mine is None or theirs is None or clearly_better(mine, theirs):
+            continue
+        spread[serial] = ModelSpread(
+            rotation_angle_deg(pose.T_reference_from_camera, other.T_reference_from_camera),
+            translation_distance_m(pose.T_reference_from_camera, other.T_reference_from_camera) * M_TO_MM,
+        )
+    return spread
 
 
 def can_refine(initial: CalibrationResult) -> bool:
@@ -187,12 +222,14 @@ def refine_global_details(
     timer.lap("holdout")
     chosen = _field_choice(heldout_rigid, heldout_field, sorted(candidates), params.field_tolerance_mm)
     heldout = {s: heldout_field[s] if s in chosen else heldout_rigid[s] for s in heldout_rigid}
-    if chosen == candidates:
-        return GlobalRefinement(with_fields, chosen, heldout_rigid, heldout_field, heldout, timer.timings_s)
-    final = with_fields.solution
-    refit = fit_global(
-        with_fields.inliers, final.cameras, final.cube_poses, symmetries, reference, params, intrinsics, chosen, False
-    )
-    timer.lap("global_refinement")
-    fit = GlobalFit(refit.solution, with_fields.outliers)
-    return GlobalRefinement(fit, chosen, heldout_rigid, heldout_field, heldout, timer.timings_s)
+    fit = with_fields
+    if chosen != candidates:
+        final = with_fields.solution
+        refit = fit_global(
+            with_fields.inliers, final.cameras, final.cube_poses, symmetries, reference, params, intrinsics, chosen,
+            False,
+        )
+        timer.lap("global_refinement")
+        fit = GlobalFit(refit.solution, with_fields.outliers)
+    spread = _model_spread(fit, chosen, rigid, with_fields, heldout_rigid, heldout_field, candidates)
+    return GlobalRefinement(fit, chosen, heldout_rigid, heldout_field, heldout, timer.timings_s, spread)

@@ -36,9 +36,13 @@ from calibration.result import CalibrationResult
 from calibration.transforms import invert_transform, make_transform
 from calibration.uncertainty import (
     FAILED_HELDOUT_MM,
-    WEAK_HELDOUT_DEG,
+    TARGET_DEG,
+    TARGET_MM,
+    FoldModel,
     HeldOutError,
+    ModelSpread,
     PoseUncertainty,
+    holdout_check,
     holdout_folds,
     verdict,
 )
@@ -251,29 +255,79 @@ def test_nothing_to_refine_without_the_reference_camera() -> None:
     assert result.method == "global" and not result.cameras and len(result.uncalibrated) == 12
 
 
-def test_holdout_folds_interleave_positions() -> None:
-    positions = [f"h{h}-c{c}" for h in range(1, 4) for c in range(1, 5)]
-    folds = holdout_folds(positions, 4)
-    assert [len(f) for f in folds] == [3, 3, 3, 3] and sorted(sum(folds, ())) == sorted(positions)
-    assert all({p.split("-")[0] for p in fold} == {"h1", "h2", "h3"} for fold in folds)
-    assert holdout_folds(positions[:1], 4) == []
+def test_holdout_folds_leave_out_whole_bands_of_height() -> None:
+    rng = np.random.default_rng(5)
+    # 6 heights x 4 captures, moved a few centimetres sideways; the booth's frame need not be level.
+    tilt = Rotation.from_euler("xy", [20, -10], degrees=True)
+    centres = {f"h{h}-c{c}": tilt.apply([*rng.normal(0, 0.04, 2), 0.4 + 0.2 * h]) for h in range(6) for c in range(4)}
+
+    folds = holdout_folds(centres, 3)
+
+    assert sorted(sum(folds, ())) == sorted(centres)
+    assert [sorted({p.split("-")[0] for p in fold}) for fold in folds] == [["h0", "h1"], ["h2", "h3"], ["h4", "h5"]]
+    assert len(holdout_folds(centres, 4)) == 4
+    assert holdout_folds(dict(list(centres.items())[:1]), 4) == []
+
+
+def test_holdout_check_predicts_a_turned_camera_and_clears_the_others() -> None:
+    booth = make_booth()
+    symmetries = {(s.serial, s.position): s.index for s in paper_solution().symmetries}
+    turned = "213622070203"
+    turn_deg = 0.3
+    transforms = dict(booth.truth)
+    # A camera turned about its own centre: its centre is right, its rotation is off by turn_deg.
+    turn = np.eye(4)
+    turn[:3, :3] = Rotation.from_rotvec(np.radians(turn_deg) * np.array([0.0, 0.6, 0.8])).as_matrix()
+    transforms[turned] = transforms[turned] @ turn
+    # ...and one shifted by 5 mm: its rotation is right, its centre is off.
+    shifted = "213622070302"
+    transforms[shifted] = make_transform(np.eye(3), [0.005, 0.0, 0.0]) @ transforms[shifted]
+    model = FoldModel(transforms, {s: DepthCorrection(1.0) for s in transforms})
+    folds = holdout_folds({p.position: p.T_reference_from_cube[:3, 3] for p in paper_solution().cube_poses}, 4)
+
+    heldout = holdout_check(booth.observations, symmetries, folds, lambda _: model)
+
+    assert heldout[turned].predicted_deg == pytest.approx(turn_deg, abs=0.05)
+    assert heldout[turned].predicted_mm < TARGET_MM
+    assert heldout[shifted].predicted_mm == pytest.approx(5.0, abs=1.0)
+    assert heldout[shifted].predicted_deg < TARGET_DEG
+    for serial, error in heldout.items():
+        rating, _ = verdict(serial == booth.reference, 24, PoseUncertainty(0.01, 0.1), error)
+        assert (rating == "ok") == (serial not in (turned, shifted)), (serial, error)
+
+
+GOOD = {"predicted_mm": 0.6, "predicted_deg": 0.04}
+APART = ModelSpread(TARGET_DEG * 1.5, 0.5)
 
 
 @pytest.mark.parametrize(
-    ("heldout", "sigma_deg", "positions", "expected"),
+    ("heldout", "spread", "sigma_deg", "positions", "expected"),
     [
-        (HeldOutError("s", 0.2, 0.02, 20), 0.01, 20, "ok"),
-        (HeldOutError("s", 0.2, WEAK_HELDOUT_DEG * 1.5, 20), 0.01, 20, "weak"),
-        (HeldOutError("s", FAILED_HELDOUT_MM * 2, 0.02, 20), 0.01, 20, "failed"),
-        (HeldOutError("s", 0.2, 0.02, 20), 0.5, 20, "weak"),
-        (HeldOutError("s", 0.2, 0.02, 20), 0.01, 2, "weak"),
-        (HeldOutError("s", None, None, 0), 0.01, 20, "weak"),
-        (None, 0.01, 20, "weak"),
+        (HeldOutError("s", 0.2, 0.02, 20, **GOOD), None, 0.01, 20, "ok"),
+        # A noisy single view is not a wrong pose: the consistency alone does not make a camera weak...
+        (HeldOutError("s", TARGET_MM * 1.5, TARGET_DEG * 1.5, 20, **GOOD), None, 0.01, 20, "ok"),
+        # ...but two depth models the check cannot tell apart that disagree on its pose do.
+        (HeldOutError("s", 0.2, 0.02, 20, **GOOD), APART, 0.01, 20, "weak"),
+        (HeldOutError("s", 0.2, 0.02, 20, predicted_mm=TARGET_MM * 1.5, predicted_deg=0.04), None, 0.01, 20, "weak"),
+        (HeldOutError("s", 0.2, 0.02, 20, predicted_mm=0.6, predicted_deg=TARGET_DEG * 1.5), None, 0.01, 20, "weak"),
+        (HeldOutError("s", FAILED_HELDOUT_MM * 2, 0.02, 20, **GOOD), None, 0.01, 20, "failed"),
+        (HeldOutError("s", 0.2, 0.02, 20, **GOOD), None, 0.5, 20, "weak"),
+        (HeldOutError("s", 0.2, 0.02, 20, **GOOD), None, 0.01, 2, "weak"),
+        (HeldOutError("s", None, None, 0), None, 0.01, 20, "weak"),
+        (None, None, 0.01, 20, "weak"),
     ],
 )
-def test_verdict_thresholds(heldout: HeldOutError | None, sigma_deg: float, positions: int, expected: str) -> None:
-    rating, reason = verdict(False, positions, PoseUncertainty(sigma_deg, 0.1), heldout)
+def test_verdict_is_ok_only_within_the_product_target(
+    heldout: HeldOutError | None, spread: ModelSpread | None, sigma_deg: float, positions: int, expected: str
+) -> None:
+    rating, reason = verdict(False, positions, PoseUncertainty(sigma_deg, 0.1), heldout, spread)
     assert rating == expected and reason
+
+
+def test_the_reference_is_not_judged_by_a_predicted_error_of_its_own_pose() -> None:
+    heldout = HeldOutError("s", 0.2, 0.05, 20, predicted_mm=TARGET_MM * 2, predicted_deg=0.05)
+    assert verdict(True, 20, PoseUncertainty(0.0, 0.0), heldout)[0] == "ok"
+    assert verdict(False, 20, PoseUncertainty(0.01, 0.1), heldout)[0] == "weak"
 
 
 def test_params_are_validated() -> None:

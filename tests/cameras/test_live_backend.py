@@ -752,7 +752,7 @@ def test_a_crash_in_start_leaves_that_camera_out_and_the_others_stream(backends:
     backend.open()
 
     health = wait_for(lambda: (h := backend.health()[crasher]).state == CameraState.FAILED and
-                      "crashed while starting" in h.detail and h, "the crashing camera left out")
+                      "left out" in h.detail and h, "the crashing camera left out")
     wait_for(lambda: all(backend.health()[s].state == CameraState.READY for s in BOOTH_SERIALS if s != crasher),
              "the other cameras ready")
     results = backend_capture(backend)

@@ -20,6 +20,7 @@ import pytest
 from calibration.metrics import ground_truth_errors
 from calibration.rgbd import RGBDFrame
 from calibration.transforms import make_transform
+from calibration.uncertainty import TARGET_DEG, TARGET_MM
 from cameras.booth_config import load_booth_config
 from cameras.interface import Burst, Fault, FaultKind, StreamProfile
 from cameras.playback import read_recording
@@ -150,7 +151,9 @@ def test_a_captured_session_calibrates_into_the_first_current_version(booth: Boo
     truth = load_ground_truth(booth.recordings)
     errors = ground_truth_errors(document.transforms(), truth.T_reference_from_camera, document.reference_camera)
     assert document.version == 1 and len(document.cameras) == 12 and document.units == "metres"
-    assert document.method == "global" and {c.verdict for c in document.cameras} == {"ok"}
+    assert document.method == "global" and {c.verdict for c in document.cameras} <= {"ok", "weak"}
+    truly_off = {e.serial for e in errors.cameras if e.translation_mm > TARGET_MM or e.rotation_deg > TARGET_DEG}
+    assert not truly_off & {c.serial for c in document.cameras if c.verdict == "ok"}  # verdicts tell the truth
     assert errors.max_rotation_deg <= MAX_ROTATION_DEG and errors.max_translation_mm <= MAX_TRANSLATION_MM
     assert document.source["session"] == booth.session
     session_folder = booth.data / "sessions" / f"{booth.session:06d}"
