@@ -386,6 +386,10 @@ def test_operator_flow_from_an_empty_session_to_a_published_calibration(
     save_element_screenshot(page.locator("#pose-view"), "pose-view")
     page.evaluate("window.scrollTo(0, 0)")
     save_screenshot(page, "result", readme=True)
+    if page.locator(".verdict-row-weak, .verdict-row-failed").count():
+        # a camera the held-out check could not prove within the target: publishing asks to confirm
+        expect(page.locator("#publish")).to_be_disabled()
+        page.check("#confirm-risky")
     page.click("#publish")
     expect(page.locator("#decision")).to_contain_text("Version 2 is now the calibration in use")
     expect(page.locator("#current-version")).to_have_text("in use: v2")
