@@ -30,6 +30,11 @@ from calibration.stopwatch import Stopwatch
 UNKNOWN_SERIAL = ""  # the serial of an observation made from no frames at all
 DEPTH_EDGE_PX = 1  # segmentation also drops the pixel on each depth discontinuity, the cube's silhouette
 PLANES_STREAM = 1  # second random stream of an observation's seed: plane sampling apart from face clustering
+# The depth focal length (px) the pixel-count thresholds are stated for: a D415 at 848x480 (65 deg).
+# A cube covers (focal x edge / distance)^2 pixels, so on another camera or resolution the same
+# distance and visibility mean this ratio squared as many: a D435 at 848x480 (87 deg, 447 px) 0.45x,
+# any camera at 424x240 a quarter.
+REFERENCE_FOCAL_PX = 665.6
 
 
 @dataclass(frozen=True, slots=True)
@@ -77,6 +82,27 @@ def _color_frame(frames: Sequence[RGBDFrame]) -> RGBDFrame:
     return with_color[len(with_color) // 2]
 
 
+def for_focal_length(params: FeatureParams, focal_px: float) -> FeatureParams:
+    """``params`` with every pixel- or point-count threshold scaled from ``REFERENCE_FOCAL_PX`` to a
+    depth camera of ``focal_px`` (geometric mean of fx and fy, pixels): the thresholds stand for a
+    distance and a visibility (a cube too far away, mostly hidden, a face seen edge-on), not for a
+    pixel count of one camera model."""
+    area = (focal_px / REFERENCE_FOCAL_PX) ** 2
+
+    def scaled(count: int) -> int:
+        return max(1, round(count * area))
+
+    segmentation, cube, faces = params.segmentation, params.cube, params.faces
+    return dataclasses.replace(
+        params,
+        segmentation=dataclasses.replace(segmentation, min_blob_px=scaled(segmentation.min_blob_px),
+                                         min_part_px=scaled(segmentation.min_part_px)),
+        cube=dataclasses.replace(cube, min_points=scaled(cube.min_points), min_face_points=scaled(cube.min_face_points),
+                                 quality_face_points=scaled(cube.quality_face_points)),
+        faces=dataclasses.replace(faces, min_cluster_points=scaled(faces.min_cluster_points)),
+    )
+
+
 def _cube_params(params: FeatureParams) -> CubeFitParams:
     """The cube fit's parameters with the outline inset the segmentation leaves (its erosion and
     the silhouette's depth-edge pixel), which a partial view's centre along its edge depends on."""
@@ -108,6 +134,8 @@ def observe_cube_with_diagnostics(
     if problem is not None:
         return reject(problem)
     try:
+        focal_px = float(np.sqrt(frames[0].depth_intrinsics.fx * frames[0].depth_intrinsics.fy))
+        params = for_focal_length(params, focal_px)
         depth_raw = median_depth(frames, params.cloud.median_min_valid_fraction)
         frame = dataclasses.replace(_color_frame(frames), depth_raw=depth_raw)
         watch.lap("median")
@@ -121,7 +149,6 @@ def observe_cube_with_diagnostics(
             return reject(f"too few cube points ({len(cloud)} < {params.cube.min_points})", mask=mask, cloud=cloud)
         faces = extract_faces(cloud.points, cloud.normals, params.faces, np.random.default_rng(seed))
         watch.lap("faces")
-        focal_px = float(np.sqrt(frame.depth_intrinsics.fx * frame.depth_intrinsics.fy))
         report = fit_cube_report(faces, serial, position, edge_m, _cube_params(params), focal_px)
         watch.lap("cube")
         result = report.result

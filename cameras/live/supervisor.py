@@ -16,6 +16,7 @@ import itertools
 import logging
 import multiprocessing
 import queue
+import signal
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -30,6 +31,19 @@ from cameras.live.timing import LiveTiming
 log = logging.getLogger(__name__)
 
 Target = Callable[[Connection, Callable[[], Any], "str | None"], None]
+# The signals of a process that crashed by itself (librealsense segfaulting in a device's start).
+# A SIGKILL or SIGTERM came from outside (the OOM killer, an operator, a watchdog): no fault of the
+# camera being started, which is then not left out.
+FAULT_SIGNALS = frozenset({signal.SIGSEGV, signal.SIGBUS, signal.SIGABRT, signal.SIGILL, signal.SIGFPE})
+SHELL_SIGNAL_BASE = 128  # a process ended by signal N may also exit with 128 + N
+
+
+def faulted(exitcode: int | None) -> bool:
+    """True when a process's ``exitcode`` (multiprocessing's: -N for signal N) says it crashed by itself."""
+    if exitcode is None:
+        return False
+    number = -exitcode if exitcode < 0 else exitcode - SHELL_SIGNAL_BASE
+    return number in {int(s) for s in FAULT_SIGNALS}
 
 
 class CameraProcessDownError(CameraError):
@@ -231,7 +245,7 @@ class Supervisor:
                     process.join(self._timing.kill_grace_s)
                     starting, self._starting = self._starting, ""
                     where = f" while starting camera {starting}" if starting else ""
-                    if starting:
+                    if starting and faulted(process.exitcode):
                         self.crashed_starting.append(starting)
                     self._down(generation, f"the camera process crashed{where} (exit code {process.exitcode})")
                 return

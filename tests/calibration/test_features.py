@@ -10,7 +10,13 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from calibration.camera_model import Distortion, Intrinsics, deproject
-from calibration.features import FeatureParams, observe_cube, observe_cube_with_diagnostics
+from calibration.features import (
+    REFERENCE_FOCAL_PX,
+    FeatureParams,
+    for_focal_length,
+    observe_cube,
+    observe_cube_with_diagnostics,
+)
 from calibration.observation import CUBE_EDGE_M, FACE_NORMALS_CUBE, CubeObservation, RejectedObservation
 from calibration.point_cloud import PointCloudParams, cube_point_cloud, median_depth
 from calibration.rgbd import RGBDFrame
@@ -179,13 +185,26 @@ def test_rejects_without_cube() -> None:
 
 def test_rejects_small_cube_for_too_few_points() -> None:
     rng = np.random.default_rng(13)
-    frames = render_burst([cube_box(corner_view(rng, distance_m=1.5), edge_m=0.1)], rng)
+    frames = render_burst([cube_box(corner_view(rng, distance_m=2.6), edge_m=0.1)], rng)
     # A 100 mm cube where booth.toml says 250 mm is not the cube at all; in a booth of 100 mm cubes it
-    # is, but at 1.5 m it gives too few points.
+    # is, but at 2.6 m this camera (385 px focal length) gives too few points.
     assert "too small for the 250 mm cube" in _reason(frames)
     small = observe_cube(frames, "p", edge_m=0.1)
     assert isinstance(small, RejectedObservation)
-    assert small.reason.startswith("too few cube points (") and small.reason.endswith(" < 1500)")
+    limit = for_focal_length(FeatureParams(), DEPTH.fx).cube.min_points
+    assert small.reason.startswith("too few cube points (") and small.reason.endswith(f" < {limit})")
+
+
+def test_point_count_thresholds_follow_the_cameras_focal_length() -> None:
+    """A cube's image grows with the focal length squared: the same distance and visibility give a
+    quarter of the points at half the resolution, so the thresholds take a quarter too."""
+    params = FeatureParams()
+    assert for_focal_length(params, REFERENCE_FOCAL_PX) == params
+    half = for_focal_length(params, REFERENCE_FOCAL_PX / 2)
+    assert half.cube.min_points == round(params.cube.min_points / 4)
+    assert half.segmentation.min_blob_px == round(params.segmentation.min_blob_px / 4)
+    assert half.faces.min_cluster_points == round(params.faces.min_cluster_points / 4)
+    assert half.cube.max_rms_m == params.cube.max_rms_m  # metres stay metres
 
 
 def level_view(rng: np.random.Generator) -> np.ndarray:

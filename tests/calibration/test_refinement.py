@@ -42,6 +42,7 @@ from calibration.uncertainty import (
     HeldOutError,
     ModelSpread,
     PoseUncertainty,
+    clearly_better,
     holdout_check,
     holdout_folds,
     verdict,
@@ -350,3 +351,6 @@ def test_field_kept_only_where_held_out_error_improves() -> None:
         assert state.correction.has_field == improves == (serial in details.field_cameras), serial
         chosen = details.heldout_field[serial] if improves else details.heldout_rigid[serial]
         assert details.heldout[serial] == chosen
+        other = details.heldout_rigid[serial] if improves else details.heldout_field[serial]
+        # the other model's pose counts only where the held-out check could not choose between them
+        assert (serial in details.model_spread) == (not clearly_better(chosen, other)), serial

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 import threading
 import time
 from dataclasses import dataclass
@@ -322,7 +323,7 @@ class FakePipeline:
         serial = config.serial
         self.rs.log(self.rs.spec.start_log, f"start {serial}")
         if serial in self.rs.spec.crash_on_start:
-            os._exit(139)  # librealsense segfaulting in start()
+            os.kill(os.getpid(), signal.SIGSEGV)  # librealsense segfaulting in start()
         errors = dict(self.rs.spec.start_errors)
         if serial in errors:
             raise RuntimeError(errors[serial])

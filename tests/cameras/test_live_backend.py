@@ -53,6 +53,7 @@ from cameras.live import (
 )
 from cameras.live.plan import NETWORK
 from cameras.live.streams import ExposureSettle, StreamState
+from cameras.live.supervisor import faulted
 from cameras.recording import Recording
 from tests.cameras.fake_realsense import (
     BOOTH_SERIALS,
@@ -761,6 +762,15 @@ def test_a_crash_in_start_leaves_that_camera_out_and_the_others_stream(backends:
     assert isinstance(results[crasher], CameraProcessError) and "crashed while starting" in str(results[crasher])
     assert all(isinstance(results[s], Recording) for s in BOOTH_SERIALS if s != crasher)
     assert any(f"while starting camera {crasher}" in failure for failure in backend.supervisor.failures)
+
+
+@pytest.mark.parametrize(("exitcode", "crashed"), [
+    (-signal.SIGSEGV, True), (128 + signal.SIGSEGV, True), (-signal.SIGABRT, True), (-signal.SIGBUS, True),
+    (-signal.SIGKILL, False), (-signal.SIGTERM, False), (1, False), (0, False), (None, False),
+])
+def test_only_a_fault_signal_blames_the_camera_being_started(exitcode: int | None, crashed: bool) -> None:
+    # An OOM kill or an operator's SIGKILL while a camera starts is no fault of that camera.
+    assert faulted(exitcode) is crashed
 
 
 def test_the_camera_process_is_restarted_when_it_dies_and_its_cameras_stream_again(backends: Any) -> None:
