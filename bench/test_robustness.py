@@ -57,10 +57,9 @@ from calibration.observation import CubeObservation
 from calibration.refinement import RefinementParams
 from calibration.result import CalibrationResult
 from cameras.isolation import map_isolated
-from cameras.observation_cache import CachedExtraction, ExtractionKey, recording_sha256, save_extraction
 from cameras.synth import synthesize
 from cameras.virtual_booth.scenario import SCENARIO_DIR
-from service.pipeline import CalibrationRun, booth_feature_params, refine, run_calibration
+from service.pipeline import CalibrationRun, booth_feature_params, keep_extractions, refine, run_calibration
 
 pytestmark = pytest.mark.bench
 
@@ -191,22 +190,6 @@ def decode_time_s(run: CalibrationRun) -> float:
     return elapsed
 
 
-def keep_extractions(run: CalibrationRun) -> int:
-    """Keep every freshly made extraction beside its recording (as captures do); how many."""
-    booth = run.recordings.booth
-    params = booth_feature_params(booth, scene_planes=True)
-    kept = 0
-    for outcome in run.outcomes:
-        if "kept" in outcome.timings_s or not outcome.timings_s:
-            continue
-        path = run.recordings.positions[outcome.position][outcome.serial]
-        factor = booth.depth_scale.get(outcome.serial, 1.0)
-        key = ExtractionKey(recording_sha256(path), params, booth.cube_edge_m, factor)
-        save_extraction(path, key, CachedExtraction(outcome.result, outcome.depth_intrinsics, dict(outcome.timings_s)))
-        kept += 1
-    return kept
-
-
 def method_summary(result: CalibrationResult, truth: Mapping[str, Any]) -> dict[str, Any]:
     """Worst and median camera error against ground truth, and how many cameras were calibrated."""
     transforms = {s: np.asarray(m) for s, m in truth["T_reference_from_camera"].items()}
@@ -278,7 +261,7 @@ def measure_row(base: str, shape: str, size: str, seed: int, folder: Path) -> di
     run = run_calibration(root, "global", workers=WORKERS)
     fresh = any("kept" not in o.timings_s for o in run.outcomes if o.timings_s)
     if fresh:
-        keep_extractions(run)
+        keep_extractions(run.recordings, booth_feature_params(run.recordings.booth, scene_planes=True), run.outcomes)
     assert run.initial is not None
     rigid = refine(run.observations, run.initial, run.recordings.booth,
                    RefinementParams(depth_self_calibration=False), run.depth_intrinsics).result

@@ -30,7 +30,14 @@ from calibration.segmentation import SegmentationParams
 from cameras.booth_config import BoothConfig
 from cameras.errors import BoothConfigError, CameraError
 from cameras.isolation import map_isolated
-from cameras.observation_cache import ExtractionKey, load_extraction, observe, recording_sha256
+from cameras.observation_cache import (
+    CachedExtraction,
+    ExtractionKey,
+    load_extraction,
+    observe,
+    recording_sha256,
+    save_extraction,
+)
 from cameras.playback import read_recording
 from cameras.recording import SensorCalibration
 from cameras.recording_set import RecordingSet, open_recording_set
@@ -172,6 +179,25 @@ def extract_observations(recordings: RecordingSet, params: FeatureParams, worker
             outcome = ObservationOutcome(serial, position, RejectedObservation(serial, position, reason), {})
         found[index] = outcome
     return found  # type: ignore[return-value]  # every task was replaced by its outcome
+
+
+def keep_extractions(recordings: RecordingSet, params: FeatureParams, outcomes: Sequence[ObservationOutcome]) -> int:
+    """Keep each fresh extraction of ``outcomes`` (made under ``params``, e.g. by
+    :func:`extract_observations`) beside its recording, as a capture keeps its cube check:
+    calibrations with the same settings then read it instead of extracting again. Returns how many
+    were kept now (outcomes read from a kept file already, or rejected unread, are skipped)."""
+    booth = recordings.booth
+    made = 0
+    for outcome in outcomes:
+        if "kept" in outcome.timings_s or not outcome.timings_s:
+            continue  # kept already, or rejected before extraction (an unreadable file)
+        path = recordings.positions[outcome.position][outcome.serial]
+        factor = booth.depth_scale.get(outcome.serial, 1.0)
+        key = ExtractionKey(recording_sha256(path), params, booth.cube_edge_m, factor)
+        save_extraction(path, key, CachedExtraction(outcome.result, outcome.depth_intrinsics, dict(outcome.timings_s),
+                                                    outcome.sensors))
+        made += 1
+    return made
 
 
 def depth_intrinsics(outcomes: Sequence[ObservationOutcome]) -> dict[str, Intrinsics]:

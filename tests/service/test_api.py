@@ -25,11 +25,12 @@ from cameras.booth_config import load_booth_config
 from cameras.interface import Burst, Fault, FaultKind, StreamProfile
 from cameras.playback import read_recording
 from cameras.playback_backend import PlaybackBackend
-from cameras.recording_set import load_ground_truth
+from cameras.recording_set import load_ground_truth, open_recording_set
 from cameras.synth import synthesize
 from service.app import create_app
 from service.auth import create_token
 from service.extrinsics_document import ExtrinsicsDocument
+from service.pipeline import booth_feature_params, extract_observations, keep_extractions
 from service.publishing import GateVerdict
 from service.settings import load_settings
 from service.store import Role, Store, open_store
@@ -49,10 +50,17 @@ MAX_CLOUD_POINTS = 30_000  # the merged cloud is subsampled to a bounded size
 
 
 def quick_recordings(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """The quick booth's recording set, rendered once per test session."""
+    """The quick booth's recording set, rendered once per test session, with the global method's
+    feature extraction kept beside each recording as captures keep theirs (each module that
+    calibrates it would otherwise extract the same 96 recordings again)."""
     root = tmp_path_factory.getbasetemp() / f"quick-seed{QUICK_SEED}"
     if not (root / "booth.toml").is_file():
-        synthesize(root, scenario="quick", seed=QUICK_SEED)
+        staging = root.with_name(root.name + ".staging")
+        synthesize(staging, scenario="quick", seed=QUICK_SEED)
+        recordings = open_recording_set(staging)
+        params = booth_feature_params(recordings.booth)
+        keep_extractions(recordings, params, extract_observations(recordings, params))
+        staging.rename(root)
     return root
 
 
