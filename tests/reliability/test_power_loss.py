@@ -53,7 +53,6 @@ from cameras.interface import SimulatedBooth
 from cameras.observation_cache import CACHE_SUFFIX
 from cameras.recording import DeviceInfo, Recording
 from cameras.recording_set import GROUND_TRUTH_FILE
-from cameras.synth import synthesize
 from cameras.virtual_backend import VirtualBackend
 from service.context import ServiceContext, build_context, recover
 from service.extrinsics_document import CameraExtrinsics, ExtrinsicsDocument
@@ -61,6 +60,7 @@ from service.publishing import GateVerdict, Publisher
 from service.settings import Settings, load_settings
 from service.store import JobStatus, Store
 from service.worker import CalibrateHandler, JobContext, JobOutcome, JobSpec, enqueue_calibration, run_in_job_process
+from tests.service.test_api import quick_recordings
 from tests.service.test_worker import group_members
 
 REPO = Path(__file__).resolve().parents[2]
@@ -579,14 +579,6 @@ def power_loss_loop(tmp_path: Path, recordings: Path, kills: int, real_calibrati
         zygote.close()
         board.close()
     return ledger
-
-
-def quick_recordings(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """The quick booth's recording set, rendered once per test session (shared with tests/service)."""
-    root = tmp_path_factory.getbasetemp() / f"quick-seed{SEED}"
-    if not (root / "booth.toml").is_file():
-        synthesize(root, scenario=SCENARIO, seed=SEED)
-    return root
 
 
 def _report(ledger: Ledger, elapsed_s: float) -> str:

@@ -21,7 +21,7 @@ from calibration.metrics import ground_truth_errors
 from calibration.transforms import make_transform
 from cameras.bag_writer import write_bag
 from cameras.booth_config import booth_config_to_toml
-from cameras.synth import booth_config_for, synthesize
+from cameras.synth import booth_config_for
 from cameras.virtual_booth import VirtualBooth, build_booth, load_scenario, render_recording
 from service.app import create_app
 from service.auth import create_token
@@ -41,6 +41,7 @@ from service.publishing import GateVerdict
 from service.settings import SettingsError, load_settings
 from service.store import Role, Store, open_store
 from service.worker import JobKind, JobOutcome
+from tests.service.test_api import quick_recordings
 
 with warnings.catch_warnings():  # starlette prefers httpx2; httpx is what this project installs
     warnings.filterwarnings("ignore", message="Using `httpx` with `starlette.testclient`")
@@ -53,14 +54,6 @@ BUMP_MM, BUMP_DEG = 10.0, 1.0
 CALIBRATED_CACHE = "quick-calibrated-service"  # written by test_api: the same booth, captured and calibrated
 LOCAL = timezone(timedelta(hours=1))
 GRACE_S = 6 * 3600.0
-
-
-def quick_recordings(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """The quick booth's recording set, rendered once per test session."""
-    root = tmp_path_factory.getbasetemp() / f"quick-seed{QUICK_SEED}"
-    if not (root / "booth.toml").is_file():
-        synthesize(root, scenario="quick", seed=QUICK_SEED)
-    return root
 
 
 # -- the schedule ---------------------------------------------------------------------------------

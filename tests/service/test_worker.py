@@ -18,7 +18,6 @@ from pathlib import Path
 import pytest
 
 from cameras.recording_set import load_ground_truth
-from cameras.synth import synthesize
 from service.exports import write_text_atomically
 from service.extrinsics_document import CameraExtrinsics, ExtrinsicsDocument
 from service.publishing import GateVerdict, Publisher
@@ -32,20 +31,13 @@ from service.worker import (
     Worker,
     WorkerConfig,
 )
+from tests.service.test_api import quick_recordings
 
 QUICK_SEED = 11
 KILL_WAIT_S = 120.0  # bounded wait for the subprocess to reach the point where it is killed
 POLL_S = 0.05  # a tiny wait between looks at the database
 SERVE_WAIT_S = 60.0
 REPO = Path(__file__).resolve().parents[2]
-
-
-def quick_recordings(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """The quick booth's recording set, rendered once per test session."""
-    root = tmp_path_factory.getbasetemp() / f"quick-seed{QUICK_SEED}"
-    if not (root / "booth.toml").is_file():
-        synthesize(root, scenario="quick", seed=QUICK_SEED)
-    return root
 
 
 def truth_document(recordings: Path) -> ExtrinsicsDocument:
