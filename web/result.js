@@ -186,8 +186,10 @@ export class ResultPanel {
     const bad = attention.length > 0 || (gate && !gate.passed);
     let headline;
     if (attention.length) {
+      // the serials only: each camera's reason stands in its row of the table below
       headline = `${attention.length} camera${attention.length === 1 ? " needs" : "s need"} attention: `
-        + attention.map((r) => `${r.serial} ${VERDICTS[r.verdict].text}${r.verdict_reason ? ` (${r.verdict_reason})` : ""}`).join("; ");
+        + attention.map((r) => `${r.serial} ${VERDICTS[r.verdict].text}`).join(", ")
+        + ". The table below gives each one's reason and what to do.";
     } else if (counts.unchecked) {
       headline = `${rows.length} cameras calibrated. The ${this.document.method} method does not check cameras on `
         + "held-out positions: judge by the residuals and the change below.";

@@ -323,7 +323,7 @@ class FakePipeline:
         serial = config.serial
         self.rs.log(self.rs.spec.start_log, f"start {serial}")
         if serial in self.rs.spec.crash_on_start:
-            os.kill(os.getpid(), signal.SIGSEGV)  # librealsense segfaulting in start()
+            os._exit(128 + signal.SIGSEGV)  # librealsense segfaulting in start(), as a shell reports it
         errors = dict(self.rs.spec.start_errors)
         if serial in errors:
             raise RuntimeError(errors[serial])
