@@ -29,6 +29,7 @@ height = 64
 width = 96
 height = 64
 """
+RETRIES = 2  # a file's runs after its first
 FIRST_FRAMESET_WAIT_MS = 10_000  # non-real-time playback delivers at once; 10 s covers a loaded machine
 
 
@@ -65,9 +66,12 @@ def test_every_recording_gives_a_frameset_through_rs_pipeline(recordings: list[P
     assert len(recordings) == 48
     empty = _empty(recordings)
     # The SDK's playback crashes about once in 750 files and, rarely, drops every frameset of one
-    # run (seen once in 192 files on CI); a user's script that tries again gets the file's frames.
-    empty = _empty(empty)
-    assert empty == [], f"{len(empty)} of {len(recordings)} files give no frameset twice: {[p.name for p in empty]}"
+    # run (seen once in 192 files on CI, and twice in a row for one file on a loaded machine); a
+    # user's script that tries again gets the file's frames.
+    for _ in range(RETRIES):
+        empty = _empty(empty)
+    assert empty == [], f"{len(empty)} of {len(recordings)} files give no frameset in {RETRIES + 1} tries: " \
+        f"{[p.name for p in empty]}"
 
 
 def _empty(paths: list[Path]) -> list[Path]:
